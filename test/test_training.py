@@ -103,3 +103,24 @@ def test_patch_matching_metric_on_constructed_cases():
     assert perfect == {'FMR': 1.0, 'IR': 1.0, 'top1': 1.0, 'pairs': 1}
     shifted = evaluate_patch_matching(eye, np.roll(eye, 1, axis=0), positions, np.zeros(4, int))
     assert shifted['IR'] == 0.0 and shifted['FMR'] == 0.0
+
+
+def test_parallel_mining_matches_serial_mining(tmp_path):
+    """Each simulated pair draws from its own (seed, room) generator: 2 workers mine exactly
+    what 1 worker mines, and the cache returns the same arrays."""
+    from vrhcf_core.training import mine_simulated
+
+    config = RegistrationConfig.preset('fast')
+    kwargs = dict(scenarios=('kinect-lidar', 'kinect-sfm'), num_keypoints=24, seed=3,
+                  augment=True, progress=False)
+    serial = mine_simulated(range(1000, 1003), config, workers=1, **kwargs)
+    cache = tmp_path / 'mined.npz'
+    parallel = mine_simulated(range(1000, 1003), config, workers=2, cache=cache, **kwargs)
+    assert cache.is_file() and len(serial) > 0
+    for name in ('source', 'target', 'positions', 'group'):
+        np.testing.assert_array_equal(getattr(serial, name), getattr(parallel, name))
+    assert set(np.unique(serial.group)) <= {0, 1, 2}
+    cached = mine_simulated(range(1000, 1003), config, workers=2, cache=cache, **kwargs)
+    np.testing.assert_array_equal(cached.source, serial.source)
+    other_seed = mine_simulated(range(1000, 1003), config, workers=1, **{**kwargs, 'seed': 4})
+    assert not np.array_equal(other_seed.source[:24], serial.source[:24])

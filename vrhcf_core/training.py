@@ -34,7 +34,7 @@ from vrhcf_core.preprocess import preprocess_cloud
 from vrhcf_core.transforms import apply_transform, random_rotation
 
 __all__ = ['MinedPatches', 'TrainOptions', 'evaluate_patch_matching', 'hardest_contrastive_loss',
-           'mine_pair', 'mine_patches', 'train']
+           'mine_pair', 'mine_patches', 'mine_simulated', 'train']
 
 LOGGER = logging.getLogger(__name__)
 POSITIVE_RADIUS_M = 0.05  # a source keypoint with a target point this close has a match
@@ -111,14 +111,75 @@ def simulated_pairs(seeds: Sequence[int], *, scenarios: Sequence[str]):
     from vrhcf_core.sim import make_pair
 
     for i, seed in enumerate(seeds):
-        scenario = scenarios[i % len(scenarios)]
-        difficulty = 'hard' if (i // len(scenarios)) % 2 else 'easy'
+        scenario, difficulty = _scenario_of(i, scenarios)
         try:
             pair = make_pair(int(seed), scenario=scenario, difficulty=difficulty)
         except RuntimeError as exc:  # a room with no usable view: skip it, keep the rest
             LOGGER.warning('skipping training scene %d: %s', seed, exc)
             continue
         yield pair.source, pair.target, pair.T_target_source
+
+
+def _scenario_of(index: int, scenarios: Sequence[str]) -> tuple[str, str]:
+    """The i-th training pair cycles through the scenarios, then alternates easy / hard."""
+    return scenarios[index % len(scenarios)], 'hard' if (index // len(scenarios)) % 2 else 'easy'
+
+
+def _mine_simulated_one(job) -> Optional[MinedPatches]:
+    """Worker: simulate pair `index` (room `pair_seed`) and mine it with its own rng."""
+    index, pair_seed, scenarios, config, num_keypoints, seed, augment = job
+    from vrhcf_core.sim import make_pair
+
+    scenario, difficulty = _scenario_of(index, scenarios)
+    try:
+        pair = make_pair(int(pair_seed), scenario=scenario, difficulty=difficulty)
+    except RuntimeError as exc:  # a room with no usable view: skip it, keep the rest
+        LOGGER.warning('skipping training scene %d: %s', pair_seed, exc)
+        return None
+    rng = np.random.default_rng((int(seed), int(pair_seed)))
+    return mine_pair(pair.source, pair.target, pair.T_target_source, config,
+                     num_keypoints=num_keypoints, rng=rng, augment=augment, group=index)
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def mine_simulated(seeds: Sequence[int], config: RegistrationConfig, *, scenarios: Sequence[str],
+                   num_keypoints: int, seed: int, augment: bool, cache: Optional[Path] = None,
+                   workers: int = 1, progress: bool = True) -> MinedPatches:
+    """Simulate and mine one pair per room seed, in `workers` processes (cached when given).
+
+    Each pair draws from its own generator seeded by (seed, room seed), so the mined data does
+    not depend on the number of workers; `group` is the pair's index in `seeds`.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    if cache is not None and Path(cache).is_file():
+        LOGGER.info('using cached patches %s', cache)
+        return MinedPatches.load(Path(cache))
+    jobs = [(i, s, tuple(scenarios), config, num_keypoints, seed, augment)
+            for i, s in enumerate(seeds)]
+    bar = dict(total=len(jobs), desc='mining patches', disable=not progress, file=sys.stderr)
+    if workers <= 1:
+        parts = [_mine_simulated_one(job) for job in tqdm(jobs, **bar)]
+    else:
+        context = multiprocessing.get_context('spawn')  # no forked torch / OpenMP state
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker) as pool:
+            parts = list(tqdm(pool.map(_mine_simulated_one, jobs, chunksize=4), **bar))
+    parts = [p for p in parts if p is not None]
+    if not parts:
+        raise ValueError('training data: no pair had overlapping patches to mine')
+    patches = MinedPatches.concatenate(parts)
+    if cache is not None:
+        Path(cache).parent.mkdir(parents=True, exist_ok=True)
+        patches.save(Path(cache))
+    return patches
 
 
 def mine_patches(pairs, config: RegistrationConfig, *, num_keypoints: int, seed: int,
@@ -225,6 +286,7 @@ class TrainOptions:
     max_steps_per_epoch: int = 0  # 0 = whole epoch (smoke tests cap it)
     progress: bool = True
     input_transform: Optional[str] = None  # override the preset's network.input_transform
+    workers: int = 1  # processes that simulate and mine the training pairs
 
 
 def _simulated_datasets(opts: TrainOptions, config: RegistrationConfig):
@@ -233,15 +295,15 @@ def _simulated_datasets(opts: TrainOptions, config: RegistrationConfig):
     val_seeds = range(900_000 + opts.seed * 1000, 900_000 + opts.seed * 1000 + opts.val_pairs)
     cache = Path(opts.data_dir) if opts.data_dir else None
     tag = (f'{config.name}_{config.voxel_grid.num_radial}x{config.voxel_grid.num_latitude}x'
-           f'{config.voxel_grid.num_longitude}_k{opts.keypoints_per_pair}_s{opts.seed}')
-    train = mine_patches(simulated_pairs(train_seeds, scenarios=opts.scenarios), config,
-                         num_keypoints=opts.keypoints_per_pair, seed=opts.seed, augment=True,
-                         cache=cache / f'train_{tag}_n{opts.train_pairs}.npz' if cache else None,
-                         progress=opts.progress)
-    val = mine_patches(simulated_pairs(val_seeds, scenarios=opts.scenarios), config,
-                       num_keypoints=opts.keypoints_per_pair, seed=opts.seed + 1, augment=False,
-                       cache=cache / f'val_{tag}_n{opts.val_pairs}.npz' if cache else None,
-                       progress=opts.progress)
+           f'{config.voxel_grid.num_longitude}_k{opts.keypoints_per_pair}_s{opts.seed}_v2')
+    common = dict(scenarios=opts.scenarios, num_keypoints=opts.keypoints_per_pair,
+                  workers=opts.workers, progress=opts.progress)
+    train = mine_simulated(train_seeds, config, seed=opts.seed, augment=True,
+                           cache=cache / f'train_{tag}_n{opts.train_pairs}.npz' if cache else None,
+                           **common)
+    val = mine_simulated(val_seeds, config, seed=opts.seed + 1, augment=False,
+                         cache=cache / f'val_{tag}_n{opts.val_pairs}.npz' if cache else None,
+                         **common)
     return train, val
 
 
@@ -408,6 +470,8 @@ def add_arguments(parser) -> None:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--max-steps-per-epoch', type=int, default=0)
     parser.add_argument('--threads', type=int, default=1, help='torch CPU threads')
+    parser.add_argument('--workers', type=int, default=1,
+                        help='processes that simulate and mine the training pairs')
     parser.add_argument('--input-transform', default=None, choices=('none', 'sqrt'),
                         help="override the preset's network input transform")
 
@@ -423,7 +487,7 @@ def run(args) -> int:
                         output=Path(args.output), data_dir=Path(args.data) if args.data else None,
                         resume=Path(args.resume) if args.resume else None,
                         max_steps_per_epoch=args.max_steps_per_epoch,
-                        input_transform=args.input_transform)
+                        input_transform=args.input_transform, workers=max(1, args.workers))
     summary = train(opts)
     print(json.dumps({k: v for k, v in summary.items() if k != 'history'}, indent=2))
     return 0 if math.isfinite(summary['best_val_IR']) else 1
