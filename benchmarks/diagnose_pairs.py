@@ -12,6 +12,7 @@ under the ground truth:
   can do with these keypoints),
 - IR / gt: share and number of matched correspondences within 0.1 m of the truth,
 - kept / kgt: correspondences surviving the filter, and how many of them are true,
+- kin / inl: kept correspondences consistent with the final transform / all consistent ones,
 - ok: RRE <= 15 deg and RTE <= 0.3 m; acc: the registrar's own acceptance (converged);
 - fit: the registrar's fitness of its final transform.
 
@@ -72,13 +73,16 @@ def main() -> int:
         row = dict(name=pair.name, category=pair.category, coverage=coverage,
                    ir=float(true.mean()) if len(true) else 0.0, gt=int(true.sum()),
                    kept=int(result.kept_mask.sum()), kept_gt=int(true[result.kept_mask].sum()),
+                   kept_inliers=int((result.kept_mask & result.inlier_mask).sum()),
+                   inliers=int(result.num_inliers),
                    ok=bool(re <= 15.0 and te <= 0.3), accepted=bool(result.converged),
                    fitness=float(result.fitness), re=re, te=te, seconds=elapsed,
                    message=result.message)
         rows.append(row)
         if not args.quiet:
             print(f"{row['name']:24s} cov {coverage:.2f} IR {row['ir']:.3f} gt {row['gt']:3d} "
-                  f"kept {row['kept']:3d} kgt {row['kept_gt']:3d} ok {int(row['ok'])} "
+                  f"kept {row['kept']:3d} kgt {row['kept_gt']:3d} kin {row['kept_inliers']:3d} "
+                  f"inl {row['inliers']:3d} ok {int(row['ok'])} "
                   f"acc {int(row['accepted'])} fit {row['fitness']:.2f} RE {re:5.1f} "
                   f"{elapsed:.2f}s {result.message[:50]}", flush=True)
     print(f'\npreset {args.preset} change {args.change} suite seed {args.seed}')

@@ -8,6 +8,7 @@
     preset: auto                # auto (fast with shipped weights, else handcrafted) | fast | paper | handcrafted
     device: auto                # auto | cpu | cuda
     weights: ""                 # empty: the weights shipped for the preset
+    torch_threads: 0            # 0: torch default; 1 is often faster on a small shared CPU
     warmup: true
     seed: 0
 

@@ -224,37 +224,51 @@ def test_parameters_map_and_validate(rng):
     parameters = {'preset': 'handcrafted', 'source.voxel_size_m': 0.02,
                   'source.max_range_m': 4.5, 'source.crop_min': [-3.0, -3.0, -1.0],
                   'source.crop_max': [3.0, 3.0, 2.0], 'target.voxel_size_m': 0.1,
-                  'target.min_range_m': 0.5, 'target.max_points': 5000}
-    with running(registrar_factory=factory_for(registrar, captured),
-                 parameters=parameters) as (under_test, peer):
-        config = captured['config']
-        assert config.name == 'handcrafted'
-        assert config.source_preprocess.voxel_size_m == 0.02
-        assert config.source_preprocess.max_range_m == 4.5
-        assert config.source_preprocess.crop_min == (-3.0, -3.0, -1.0)
-        assert config.source_preprocess.crop_max == (3.0, 3.0, 2.0)
-        assert config.target_preprocess.voxel_size_m == 0.1
-        assert config.target_preprocess.min_range_m == 0.5
-        assert config.target_preprocess.max_points == 5000
-        assert config.target_preprocess.crop_min is None
-        assert math.isinf(config.target_preprocess.max_range_m)
+                  'target.min_range_m': 0.5, 'target.max_points': 5000, 'torch_threads': 1}
+    import torch
 
-        def set_remote(name, value):
-            request = SetParameters.Request()
-            request.parameters = [Parameter(name, value=value).to_parameter_msg()]
-            return peer.call(SetParameters, f'{NODE}/set_parameters', request).results[0]
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with running(registrar_factory=factory_for(registrar, captured),
+                     parameters=parameters) as (under_test, peer):
+            assert torch.get_num_threads() == 1
+            _check_parameters(captured, under_test, peer)
+    finally:
+        torch.set_num_threads(threads_before)
 
-        assert set_remote('sync_slop', 0.1).successful
-        assert under_test.node._pairer.sync_slop_s == 0.1
-        result = set_remote('mode', 'sideways')
-        assert not result.successful and 'mode must be one of' in result.reason
-        result = set_remote('min_fitness', 1.5)
-        assert not result.successful and 'out of range' in result.reason
-        result = set_remote('preset', 'paper')
-        assert not result.successful and 'read-only' in result.reason
-        result = set_remote('min_input_points', 10_000_000)
-        assert not result.successful and 'max_input_points' in result.reason
-        assert set_remote('mode', 'on_demand').successful
+
+def _check_parameters(captured, under_test, peer):
+    config = captured['config']
+    assert config.name == 'handcrafted'
+    assert config.source_preprocess.voxel_size_m == 0.02
+    assert config.source_preprocess.max_range_m == 4.5
+    assert config.source_preprocess.crop_min == (-3.0, -3.0, -1.0)
+    assert config.source_preprocess.crop_max == (3.0, 3.0, 2.0)
+    assert config.target_preprocess.voxel_size_m == 0.1
+    assert config.target_preprocess.min_range_m == 0.5
+    assert config.target_preprocess.max_points == 5000
+    assert config.target_preprocess.crop_min is None
+    assert math.isinf(config.target_preprocess.max_range_m)
+
+    def set_remote(name, value):
+        request = SetParameters.Request()
+        request.parameters = [Parameter(name, value=value).to_parameter_msg()]
+        return peer.call(SetParameters, f'{NODE}/set_parameters', request).results[0]
+
+    assert set_remote('sync_slop', 0.1).successful
+    assert under_test.node._pairer.sync_slop_s == 0.1
+    result = set_remote('mode', 'sideways')
+    assert not result.successful and 'mode must be one of' in result.reason
+    result = set_remote('min_fitness', 1.5)
+    assert not result.successful and 'out of range' in result.reason
+    result = set_remote('preset', 'paper')
+    assert not result.successful and 'read-only' in result.reason
+    result = set_remote('torch_threads', 4)
+    assert not result.successful and 'read-only' in result.reason
+    result = set_remote('min_input_points', 10_000_000)
+    assert not result.successful and 'max_input_points' in result.reason
+    assert set_remote('mode', 'on_demand').successful
 
 
 def test_invalid_startup_parameters_raise(rng):

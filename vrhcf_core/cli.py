@@ -24,6 +24,9 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--device', default='auto', help='auto | cpu | cuda[:N]')
     parser.add_argument('--weights', default=None, help='3DCCN weights (.safetensors)')
     parser.add_argument('--seed', type=int, default=None, help='random seed (determinism)')
+    parser.add_argument('--threads', type=int, default=0,
+                        help="torch CPU threads (0 = torch's default; 1 is often faster on a "
+                             'small shared CPU)')
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -71,6 +74,10 @@ def _make_registrar(args):
     from vrhcf_core.config import RegistrationConfig
     from vrhcf_core.registrar import Registrar, default_preset
 
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
     preset = args.preset or default_preset()
     overrides = {} if args.seed is None else {'seed': args.seed}
     config = RegistrationConfig.preset(preset, **overrides)

@@ -74,6 +74,10 @@ GENERAL_SPECS: Tuple[ParamSpec, ...] = (
               choices=DEVICES),
     ParamSpec('weights', '', 'Path to 3DCCN weights; empty = the weights shipped for the preset.',
               read_only=True),
+    ParamSpec('torch_threads', 0,
+              "CPU threads for torch (descriptor network, matching, filtering); 0 = torch's "
+              'default. 1 is often faster on a small CPU shared with other nodes.',
+              read_only=True, min_value=0, max_value=256),
     ParamSpec('warmup', True,
               'Run one small registration at start so the first real pair is not slowed by '
               'lazy library initialisation.', read_only=True),

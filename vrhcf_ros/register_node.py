@@ -268,6 +268,10 @@ class RegisterNode(Node):
             sync_slop_s=self._values['sync_slop'],
             queue_size=self._values['pair_queue_size'])
 
+        if self._values['torch_threads'] > 0:
+            import torch
+
+            torch.set_num_threads(self._values['torch_threads'])
         factory = registrar_factory or _default_registrar_factory
         started = time.monotonic()
         try:
