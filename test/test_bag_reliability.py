@@ -184,7 +184,7 @@ def test_load_100k_point_clouds_at_10_hz_for_30_s(tmp_path):
                                    'min_inliers': 10, 'min_inlier_ratio': 0.0})
     published_stamps = {}
     rss = {}
-    trace = []  # (s, MB) once per second
+    trace = []  # (s, MB) at every publish, 10 per second
     duration_s, rate_hz = 30.0, 10.0
     try:
         node.start()
@@ -205,8 +205,7 @@ def test_load_100k_point_clouds_at_10_hz_for_30_s(tmp_path):
                 pub.publish(bytes(data))
             published_stamps[stamp_ns] = time.time()
             elapsed = time.monotonic() - started
-            if k % int(rate_hz) == 0:
-                trace.append((elapsed, process.memory_info().rss / 2**20))
+            trace.append((elapsed, process.memory_info().rss / 2**20))  # every 0.1 s
             if 'at_10s' not in rss and elapsed >= 10.0:
                 rss['at_10s'] = process.memory_info().rss
             assert node.alive(), node.log_text()
@@ -225,8 +224,9 @@ def test_load_100k_point_clouds_at_10_hz_for_30_s(tmp_path):
     assert node.returncode == 0, node.log_text()
     # The RSS swings by +-70 MB with the registration in flight (patch grids, similarity
     # matrices, message buffers; measured), so two single samples at 10 s and 30 s differ by
-    # chance. A leak is a trend: fit a line to the once-per-second samples from 10 s to 30 s and
-    # take its rise over those 20 s as the growth.
+    # chance. A leak is a trend: fit a line to the 10-per-second samples from 10 s to 30 s and
+    # take its rise over those 20 s as the growth (one sample per second left the fitted rise
+    # within reach of the swings: +45 MB once with no leak; 200 samples narrow it).
     trace.append((time.monotonic() - started, rss['at_30s'] / 2**20))
     window = np.array([(t, m) for t, m in trace if t >= 10.0])
     slope_mb_per_s = np.polyfit(window[:, 0], window[:, 1], 1)[0]
@@ -248,7 +248,7 @@ def test_load_100k_point_clouds_at_10_hz_for_30_s(tmp_path):
     print(f'load: node RSS {rss["start"] / 2**20:.0f} MB before, {rss["at_10s"] / 2**20:.0f} MB '
           f'at 10 s, {rss["at_30s"] / 2**20:.0f} MB at 30 s; fitted growth 10-30 s '
           f'{growth_mb:+.1f} MB over {len(window)} samples')
-    print('load: RSS trace (s: MB) ' + ', '.join(f'{t:.0f}: {m:.0f}' for t, m in trace[::3]))
+    print('load: RSS trace (s: MB) ' + ', '.join(f'{t:.0f}: {m:.0f}' for t, m in trace[::30]))
     if len(latencies):
         print(f'load: latency stamp -> transform received: median {np.median(latencies):.2f} s, '
               f'max {latencies.max():.2f} s over {len(latencies)} outputs; preset '

@@ -147,7 +147,8 @@ def test_gradients_reach_every_parameter():
 
 # ---------------------------------------------------------------- circularity
 
-@pytest.mark.parametrize('config', [FAST, SMALL], ids=['fast', 'small'])
+@pytest.mark.parametrize('config', [FAST, SMALL, dict(SMALL, pooling='longitude')],
+                         ids=['fast', 'small', 'small-longitude-pooling'])
 @pytest.mark.parametrize('shift', [1, 3, -5])
 def test_rolling_longitude_rolls_the_feature_map(config, shift):
     model = make(config)
@@ -177,6 +178,29 @@ def test_latitude_flip_is_not_an_invariance():
         descriptor = model(x)
         flipped = model(torch.flip(x, dims=[2]))
     assert (descriptor - flipped).abs().max() > 1e-3
+
+
+def test_longitude_pooling_keeps_latitude_in_the_descriptor(monkeypatch):
+    """Max over the whole map forgets where a feature sits in latitude; 'longitude' pooling
+    keeps it: one feature map and its latitude-reversed copy give one descriptor with 'lat_lon'
+    pooling and two different ones with 'longitude' pooling."""
+    plain, latitude = make(SMALL).eval(), make(dict(SMALL, pooling='longitude')).eval()
+    num_latitude = SMALL['grid'][1]
+    feature_map = torch.rand(1, SMALL['descriptor_dim'], num_latitude, SMALL['grid'][2],
+                             generator=torch.Generator().manual_seed(0))
+    maps = {'up': feature_map, 'down': feature_map.flip(2)}
+    with torch.inference_mode():
+        out = {}
+        for name, model in (('plain', plain), ('latitude', latitude)):
+            for which, fmap in maps.items():
+                monkeypatch.setattr(model, 'features', lambda x, fmap=fmap: fmap)
+                out[name, which] = model(torch.zeros(1, *SMALL['grid']))
+    torch.testing.assert_close(out['plain', 'up'], out['plain', 'down'])
+    assert (out['latitude', 'up'] - out['latitude', 'down']).abs().max() > 1e-3
+    assert latitude.architecture_signature()['pooling'] == 'longitude'
+    assert 'pooling' not in plain.architecture_signature()
+    with pytest.raises(ValueError, match='pooling'):
+        make(dict(SMALL, pooling='mean'))
 
 
 def test_latitude_is_not_circular():

@@ -1,10 +1,12 @@
 """The shipped `fast` 3DCCN weights: they load, are the default, and match held-out patches.
 
 Thresholds come from measurements on the held-out simulated kinect-lidar pairs below (scene
-seeds 990000+, disjoint from the training seeds 1000-1299 and validation seeds 900000+):
-trained IR 0.20, FMR 1.00; handcrafted IR 0.21, FMR 0.88; random init IR 0.006, FMR 0.00.
-The trained network is far above a random network and on a par with the handcrafted grid on
-this patch-level metric (see vrhcf_core/weights/MODEL_CARD.md for the registration figures).
+seeds 990000+, disjoint from the training seeds 1000-1799 and validation seeds 900000+):
+trained IR 0.266, FMR 1.00; handcrafted IR 0.227, FMR 0.83; random init IR 0.038, FMR 0.33.
+(On six kinect-sfm rooms of the same seeds: trained 0.154 / 1.00, handcrafted 0.137 / 0.83.)
+Mining and both descriptors are deterministic, so the margins below only absorb floating-point
+differences between machines (see vrhcf_core/weights/MODEL_CARD.md for the registration
+figures).
 """
 import numpy as np
 import pytest
@@ -58,9 +60,32 @@ def test_trained_descriptor_matches_held_out_patches(held_out):
               (('trained', trained.eval()), ('random', random_init.eval()),
                ('handcrafted', None))}
     assert scores['trained']['pairs'] >= 5
-    assert scores['trained']['IR'] >= 0.15, scores
-    assert scores['trained']['FMR'] >= 0.8, scores
-    assert scores['random']['IR'] < 0.05, scores
+    assert scores['trained']['IR'] >= 0.24, scores
+    assert scores['trained']['FMR'] >= 0.95, scores
+    assert scores['random']['IR'] < 0.08, scores
     assert scores['trained']['IR'] > 5 * scores['random']['IR'], scores
-    assert scores['trained']['IR'] >= 0.8 * scores['handcrafted']['IR'], scores
+    # the trained descriptor clearly beats the handcrafted grid (measured 1.17x, FMR 1.00 vs 0.83)
+    assert scores['trained']['IR'] >= 1.1 * scores['handcrafted']['IR'], scores
+    assert scores['trained']['FMR'] > scores['handcrafted']['FMR'], scores
     assert np.isfinite(list(scores['trained'].values())).all()
+
+
+def test_sphere_ablation_weights_are_shipped_and_benched():
+    """The bench's MSN-vs-sphere ablation uses a network retrained on sphere-normalized grids
+    (same data and schedule as the shipped MSN network), not the MSN network fed sphere grids."""
+    from dataclasses import replace
+
+    from vrhcf_core.bench import SPHERE_ABLATION_WEIGHTS, bench_methods
+
+    assert has_shipped_weights(SPHERE_ABLATION_WEIGHTS)
+    config = RegistrationConfig.preset('fast').with_stage(voxel_grid={'normalization': 'sphere'})
+    meta = load_weights(build_network(config), shipped_weights_path(SPHERE_ABLATION_WEIGHTS))
+    assert meta['normalization'] == 'sphere' and meta['trained_by'] == 'vrhcf train'
+    shipped = load_weights(build_network(config), shipped_weights_path('fast'))
+    assert shipped['normalization'] == 'msn'
+    methods = dict(bench_methods(quick=True))
+    ablation = methods['ablation fast sphere-norm (retrained)']
+    assert ablation.voxel_grid.normalization == 'sphere'
+    registrar = Registrar(ablation, device='cpu')  # loads the ablation weights, not fast's
+    assert registrar.config.weights_preset == SPHERE_ABLATION_WEIGHTS
+    assert replace(ablation, weights_preset=None).voxel_grid == config.voxel_grid

@@ -8,7 +8,7 @@ single-stage SC2).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import logging
 import sys
 import time
@@ -26,6 +26,7 @@ SCENARIOS = ('kinect-sfm', 'kinect-lidar')
 DIFFICULTIES = ('easy', 'hard')
 SUITE_SEED = 20240710  # fixed: the standard suite never changes between runs
 FPFH_VOXELS_M = (0.03, 0.05, 0.08)
+SPHERE_ABLATION_WEIGHTS = 'fast_sphere'  # shipped weights of the retrained sphere ablation
 
 
 @dataclass
@@ -83,8 +84,17 @@ def bench_methods(*, quick: bool, include_paper: bool = False) -> list[tuple[str
     if include_paper:
         methods.append(('vrhcf:paper', RegistrationConfig.preset('paper')))
     methods += [('fpfh-ransac', 'fpfh-ransac'), ('fpfh-fgr', 'fpfh-fgr'), ('icp', 'icp')]
+    from vrhcf_core.weights import has_shipped_weights
+
+    sphere = cfg.with_stage(voxel_grid={'normalization': 'sphere'})
+    if base == 'fast' and has_shipped_weights(SPHERE_ABLATION_WEIGHTS):
+        # the paper's ablation: a network trained on sphere-normalized grids (same data, same
+        # schedule as the shipped MSN network), not the MSN network fed sphere grids
+        methods.append((f'ablation {base} sphere-norm (retrained)',
+                        replace(sphere, weights_preset=SPHERE_ABLATION_WEIGHTS)))
+    else:
+        methods.append((f'ablation {base} sphere-norm', sphere))
     ablations = [
-        ('sphere-norm', {'voxel_grid': {'normalization': 'sphere'}}),
         ('mnn', {'matching': {'method': 'mnn'}}),
         ('no-filter', {'filtering': {'method': 'none'}}),
     ]
@@ -93,8 +103,7 @@ def bench_methods(*, quick: bool, include_paper: bool = False) -> list[tuple[str
     for label, change in ablations:
         methods.append((f'ablation {base} {label}', cfg.with_stage(**change)))
     if base != 'handcrafted':
-        # The network was trained on MSN grids, so swapping its input normalization is not the
-        # paper's retrained ablation; on the handcrafted descriptor the swap is a fair test.
+        # The same swap on the descriptor that needs no training.
         methods.append(('ablation handcrafted sphere-norm', RegistrationConfig.preset(
             'handcrafted').with_stage(voxel_grid={'normalization': 'sphere'})))
     return methods

@@ -122,9 +122,11 @@ class NetworkConfig:
     channels_2d: tuple[int, ...] = (32, 64, 64)
     descriptor_dim: int = 32
     input_transform: str = 'none'  # 'none' | 'sqrt' (applied to the grid inside the network)
+    pooling: str = 'lat_lon'  # 'lat_lon' (paper) | 'longitude' (keeps latitude; network.py)
 
     def __post_init__(self) -> None:
         _choice(self.input_transform, 'network.input_transform', ('none', 'sqrt'))
+        _choice(self.pooling, 'network.pooling', ('lat_lon', 'longitude'))
         object.__setattr__(self, 'channels_3d', tuple(int(c) for c in self.channels_3d))
         object.__setattr__(self, 'channels_2d', tuple(int(c) for c in self.channels_2d))
         _check(len(self.channels_3d) >= 1 and min(self.channels_3d) > 0, 'channels_3d',
@@ -276,12 +278,15 @@ _FAST = RegistrationConfig(
     name='fast',
     source_preprocess=_KINECT_FAST,
     target_preprocess=_KINECT_FAST,
-    keypoints=KeypointConfig(num_keypoints=1500, method='fps', spacing_m=0.12),
+    # <= 3000: an SfM reconstruction or a LiDAR scan covers several times the Kinect's view and
+    # 1500 left their keypoints too sparse (vrhcf_core/weights/MODEL_CARD.md, 'keypoints')
+    keypoints=KeypointConfig(num_keypoints=3000, method='fps', spacing_m=0.12),
     patches=PatchConfig(radius_m=0.35, num_points=384),
     voxel_grid=VoxelGridConfig(num_longitude=24, num_latitude=8, num_radial=8),
     descriptor=DescriptorConfig(kind='network', batch_size=256),
     # ~40 k parameters, ~0.3 ms per patch on one core of this machine (benchmarks/bench_network)
-    network=NetworkConfig(channels_3d=(8, 16, 32), channels_2d=(32, 32), descriptor_dim=32),
+    network=NetworkConfig(channels_3d=(8, 16, 32), channels_2d=(32, 32), descriptor_dim=32,
+                          input_transform='sqrt', pooling='longitude'),
     matching=MatchingConfig(method='scg'),
     filtering=FilterConfig(method='hcf', num_layers=3, keep_ratio=0.8, sigma_d_m=0.1),
     pose=PoseConfig(method='svd', icp_refine=True),

@@ -38,6 +38,10 @@ import torch.nn.functional as F
 __all__ = ['CylindricalConvNet', 'INPUT_TRANSFORMS', 'circular_pad_longitude']
 
 INPUT_TRANSFORMS = ('none', 'sqrt')
+# 'lat_lon' (the paper, SpinNet): max over the whole (Lat, Lon) map. 'longitude': max over
+# longitude only (the LRF's ambiguous axis), then a linear layer over (D x Lat): the latitude,
+# measured from the LRF's stable normal axis, stays in the descriptor.
+POOLINGS = ('lat_lon', 'longitude')
 
 # Authors' layout of the 2D stage: kernel 3 in the body, kernel 2 in the head and projection.
 _BODY_KERNEL = 3
@@ -158,12 +162,15 @@ class CylindricalConvNet(nn.Module):
 
     def __init__(self, *, grid: tuple[int, int, int], channels_3d: tuple[int, ...],
                  channels_2d: tuple[int, ...], descriptor_dim: int,
-                 input_transform: str = 'none') -> None:
+                 input_transform: str = 'none', pooling: str = 'lat_lon') -> None:
         super().__init__()
         if input_transform not in INPUT_TRANSFORMS:
             raise ValueError(f'input_transform must be one of {INPUT_TRANSFORMS}, got '
                              f'{input_transform!r}')
+        if pooling not in POOLINGS:
+            raise ValueError(f'pooling must be one of {POOLINGS}, got {pooling!r}')
         self.input_transform = input_transform
+        self.pooling = pooling
         self.grid = _check_positive_ints('grid', grid, length=3)
         self.channels_3d = _check_positive_ints('channels_3d', channels_3d, min_length=1)
         self.channels_2d = _check_positive_ints('channels_2d', channels_2d)
@@ -203,6 +210,8 @@ class CylindricalConvNet(nn.Module):
             in_channels, self.descriptor_dim, kernel=_HEAD_KERNEL,
             dilation=_capped_dilation(dilation, _HEAD_KERNEL, extent), norm=False, relu=False))
         self.blocks_2d = nn.ModuleList(layers_2d)
+        self.latitude_head = (nn.Linear(self.descriptor_dim * num_latitude, self.descriptor_dim)
+                              if pooling == 'longitude' else None)
 
     @classmethod
     def from_config(cls, config: Any = None, **kwargs: Any) -> CylindricalConvNet:
@@ -211,7 +220,7 @@ class CylindricalConvNet(nn.Module):
         if config is not None:
             fields = {name: getattr(config, name)
                       for name in ('grid', 'channels_3d', 'channels_2d', 'descriptor_dim',
-                                   'input_transform') if hasattr(config, name)}
+                                   'input_transform', 'pooling') if hasattr(config, name)}
         fields.update(kwargs)
         return cls(**fields)
 
@@ -226,6 +235,7 @@ class CylindricalConvNet(nn.Module):
             # only when set, so files written before the option existed still match
             **({'input_transform': self.input_transform}
                if self.input_transform != 'none' else {}),
+            **({'pooling': self.pooling} if self.pooling != 'lat_lon' else {}),
         }
 
     def num_parameters(self) -> int:
@@ -255,5 +265,9 @@ class CylindricalConvNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """`(B, R, Lat, Lon)` float grid -> `(B, D)` L2-normalized descriptors."""
-        x = self.features(x).amax(dim=(2, 3))  # (B, D)
+        x = self.features(x)  # (B, D, Lat, Lon)
+        if self.latitude_head is None:
+            x = x.amax(dim=(2, 3))  # (B, D)
+        else:
+            x = self.latitude_head(x.amax(dim=3).flatten(1))  # (B, D * Lat) -> (B, D)
         return F.normalize(x, dim=1)

@@ -93,7 +93,8 @@ def build_network(config: RegistrationConfig):
                               channels_3d=config.network.channels_3d,
                               channels_2d=config.network.channels_2d,
                               descriptor_dim=config.network.descriptor_dim,
-                              input_transform=config.network.input_transform)
+                              input_transform=config.network.input_transform,
+                              pooling=config.network.pooling)
 
 
 def _load_model(config: RegistrationConfig, weights: Optional[Union[str, Path]], device: str):
@@ -157,7 +158,7 @@ class Registrar:
                            np.array([0.5, -0.3, 0.1]))
         target = apply_transform(source, T).astype(np.float32)
         kp = self.config.keypoints
-        capped = min(kp.num_keypoints, 1500)  # bound the warm-up of the paper-size preset
+        capped = min(kp.num_keypoints, 3000)  # the fast cap; bounds the paper-size preset
         warm = copy.copy(self)
         warm.config = replace(self.config, keypoints=replace(
             kp, num_keypoints=capped, min_keypoints=min(kp.min_keypoints, capped)))

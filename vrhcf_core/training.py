@@ -287,6 +287,8 @@ class TrainOptions:
     progress: bool = True
     input_transform: Optional[str] = None  # override the preset's network.input_transform
     workers: int = 1  # processes that simulate and mine the training pairs
+    normalization: Optional[str] = None  # override voxel_grid.normalization ('msn' | 'sphere')
+    pooling: Optional[str] = None  # override network.pooling ('lat_lon' | 'longitude')
 
 
 def _simulated_datasets(opts: TrainOptions, config: RegistrationConfig):
@@ -294,8 +296,10 @@ def _simulated_datasets(opts: TrainOptions, config: RegistrationConfig):
     train_seeds = range(1000 + opts.seed * 100_000, 1000 + opts.seed * 100_000 + opts.train_pairs)
     val_seeds = range(900_000 + opts.seed * 1000, 900_000 + opts.seed * 1000 + opts.val_pairs)
     cache = Path(opts.data_dir) if opts.data_dir else None
-    tag = (f'{config.name}_{config.voxel_grid.num_radial}x{config.voxel_grid.num_latitude}x'
-           f'{config.voxel_grid.num_longitude}_k{opts.keypoints_per_pair}_s{opts.seed}_v2')
+    vg = config.voxel_grid
+    norm = '' if vg.normalization == 'msn' else f'_{vg.normalization}'
+    tag = (f'{config.name}_{vg.num_radial}x{vg.num_latitude}x{vg.num_longitude}{norm}'
+           f'_k{opts.keypoints_per_pair}_s{opts.seed}_v2')
     common = dict(scenarios=opts.scenarios, num_keypoints=opts.keypoints_per_pair,
                   workers=opts.workers, progress=opts.progress)
     train = mine_simulated(train_seeds, config, seed=opts.seed, augment=True,
@@ -317,6 +321,10 @@ def train(opts: TrainOptions, *, data: Optional[tuple[MinedPatches, MinedPatches
     config = RegistrationConfig.preset(opts.preset)
     if opts.input_transform is not None:
         config = config.with_stage(network={'input_transform': opts.input_transform})
+    if opts.pooling is not None:
+        config = config.with_stage(network={'pooling': opts.pooling})
+    if opts.normalization is not None:  # e.g. the retrained MSN-vs-sphere ablation
+        config = config.with_stage(voxel_grid={'normalization': opts.normalization})
     if config.descriptor.kind != 'network':
         raise ValueError(f'preset: {opts.preset!r} has no network to train')
     device = resolve_device(opts.device)
@@ -371,7 +379,7 @@ def train(opts: TrainOptions, *, data: Optional[tuple[MinedPatches, MinedPatches
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             bar.set_postfix(loss=f'{np.mean(losses[-20:]):.4f}')
         scheduler.step()
         model.eval()
@@ -393,6 +401,8 @@ def train(opts: TrainOptions, *, data: Optional[tuple[MinedPatches, MinedPatches
                 'val_FMR': val['FMR'], 'val_top1': val['top1'], 'train_patches': len(train_set),
                 'val_patches': len(val_set), 'seed': opts.seed, 'trained_by': 'vrhcf train',
                 'input_transform': config.network.input_transform,
+                'normalization': config.voxel_grid.normalization,
+                'pooling': config.network.pooling,
             })
             model.to(device)
     summary = {'best_val_IR': best, 'handcrafted_val': baseline, 'history': history,
@@ -470,6 +480,10 @@ def add_arguments(parser) -> None:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--max-steps-per-epoch', type=int, default=0)
     parser.add_argument('--threads', type=int, default=1, help='torch CPU threads')
+    parser.add_argument('--pooling', default=None, choices=('lat_lon', 'longitude'),
+                        help="override the preset's network pooling")
+    parser.add_argument('--normalization', default=None, choices=('msn', 'sphere'),
+                        help="override the preset's grid normalization (ablation training)")
     parser.add_argument('--workers', type=int, default=1,
                         help='processes that simulate and mine the training pairs')
     parser.add_argument('--input-transform', default=None, choices=('none', 'sqrt'),
@@ -487,7 +501,8 @@ def run(args) -> int:
                         output=Path(args.output), data_dir=Path(args.data) if args.data else None,
                         resume=Path(args.resume) if args.resume else None,
                         max_steps_per_epoch=args.max_steps_per_epoch,
-                        input_transform=args.input_transform, workers=max(1, args.workers))
+                        input_transform=args.input_transform, workers=max(1, args.workers),
+                        normalization=args.normalization, pooling=args.pooling)
     summary = train(opts)
     print(json.dumps({k: v for k, v in summary.items() if k != 'history'}, indent=2))
     return 0 if math.isfinite(summary['best_val_IR']) else 1
