@@ -223,14 +223,18 @@ def test_load_100k_point_clouds_at_10_hz_for_30_s(tmp_path):
         ros.close()
     assert node.returncode == 0, node.log_text()
     # The RSS swings by +-70 MB with the registration in flight (patch grids, similarity
-    # matrices, message buffers; measured), so two single samples at 10 s and 30 s differ by
-    # chance. A leak is a trend: fit a line to the 10-per-second samples from 10 s to 30 s and
-    # take its rise over those 20 s as the growth (one sample per second left the fitted rise
-    # within reach of the swings: +45 MB once with no leak; 200 samples narrow it).
+    # matrices, message buffers; measured), and a fitted 10-30 s trend still followed where in
+    # that cycle the samples fell (+45 and +49 MB with no leak: 823 MB at 10 s, 787 MB at 30 s).
+    # A leak raises the peaks: every ~1 s registration reaches the same working set, so compare
+    # the highest RSS of 20-30 s with the highest of 10-20 s (each window holds several
+    # registrations; a leak of 5 MB per registration shows as ~25 MB).
     trace.append((time.monotonic() - started, rss['at_30s'] / 2**20))
-    window = np.array([(t, m) for t, m in trace if t >= 10.0])
-    slope_mb_per_s = np.polyfit(window[:, 0], window[:, 1], 1)[0]
-    growth_mb = 20.0 * slope_mb_per_s
+    samples = np.array(trace)
+    first = samples[(samples[:, 0] >= 10.0) & (samples[:, 0] < 20.0), 1]
+    second = samples[samples[:, 0] >= 20.0, 1]
+    growth_mb = float(second.max() - first.max())
+    window = samples[samples[:, 0] >= 10.0]
+    fitted_mb = 20.0 * np.polyfit(window[:, 0], window[:, 1], 1)[0]
     d = collector.latest_diagnostics()[-1]
     outputs = collector.snapshot(collector.transforms)
     stamps = [r.msg.header.stamp.sec * 10**9 + r.msg.header.stamp.nanosec for r in outputs]
@@ -246,14 +250,15 @@ def test_load_100k_point_clouds_at_10_hz_for_30_s(tmp_path):
           f'{d["pairs_accepted"]}, quality rejects {d["quality_rejected_total"]}, unpaired '
           f'{d["unpaired_dropped"]}, still buffered {leftover}')
     print(f'load: node RSS {rss["start"] / 2**20:.0f} MB before, {rss["at_10s"] / 2**20:.0f} MB '
-          f'at 10 s, {rss["at_30s"] / 2**20:.0f} MB at 30 s; fitted growth 10-30 s '
-          f'{growth_mb:+.1f} MB over {len(window)} samples')
+          f'at 10 s, {rss["at_30s"] / 2**20:.0f} MB at 30 s; peak 10-20 s {first.max():.0f} MB, '
+          f'peak 20-30 s {second.max():.0f} MB: growth {growth_mb:+.1f} MB (fitted trend '
+          f'{fitted_mb:+.1f} MB over {len(window)} samples)')
     print('load: RSS trace (s: MB) ' + ', '.join(f'{t:.0f}: {m:.0f}' for t, m in trace[::30]))
     if len(latencies):
         print(f'load: latency stamp -> transform received: median {np.median(latencies):.2f} s, '
               f'max {latencies.max():.2f} s over {len(latencies)} outputs; preset '
               f'{d.get("preset")}, last registration {d.get("last_registration_s")} s')
-    assert growth_mb < 50.0
+    assert growth_mb < 35.0  # 3.5 MB/s between the windows; measured +2.7 MB with no leak
     assert outputs, 'no transform under load'
     assert set(stamps) <= set(published_stamps), 'an output not stamped with a source stamp'
     # Every pair formed was registered or counted as dropped ...
