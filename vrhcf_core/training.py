@@ -172,14 +172,7 @@ def mine_simulated(seeds: Sequence[int], config: RegistrationConfig, *, scenario
         context = multiprocessing.get_context('spawn')  # no forked torch / OpenMP state
         with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker) as pool:
             parts = list(tqdm(pool.map(_mine_simulated_one, jobs, chunksize=4), **bar))
-    parts = [p for p in parts if p is not None]
-    if not parts:
-        raise ValueError('training data: no pair had overlapping patches to mine')
-    patches = MinedPatches.concatenate(parts)
-    if cache is not None:
-        Path(cache).parent.mkdir(parents=True, exist_ok=True)
-        patches.save(Path(cache))
-    return patches
+    return _collect(parts, cache)
 
 
 def mine_patches(pairs, config: RegistrationConfig, *, num_keypoints: int, seed: int,
@@ -197,8 +190,13 @@ def mine_patches(pairs, config: RegistrationConfig, *, num_keypoints: int, seed:
                                                      disable=not progress, file=sys.stderr)):
         mined = mine_pair(source, target, T, config, num_keypoints=num_keypoints, rng=rng,
                           augment=augment, group=group)
-        if mined is not None:
-            parts.append(mined)
+        parts.append(mined)
+    return _collect(parts, cache)
+
+
+def _collect(parts: Sequence[Optional[MinedPatches]], cache: Optional[Path]) -> MinedPatches:
+    """One MinedPatches from the pairs that had overlap (None: skipped), cached when asked."""
+    parts = [p for p in parts if p is not None]
     if not parts:
         raise ValueError('training data: no pair had overlapping patches to mine')
     patches = MinedPatches.concatenate(parts)
