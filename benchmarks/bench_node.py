@@ -73,34 +73,31 @@ def main() -> int:
     peer.wait_for_subscribers(target_pub)
     time.sleep(1.0)
     start = time.monotonic()
-    next_cam = next_lid = next_rss = start
-    sent_cam = sent_lid = 0
+    # per stream: publisher, frames, period (camera 15 Hz, LiDAR 10 Hz), next due time, sent
+    streams = [[source_pub, cams, 1 / 15, start, 0], [target_pub, lids, 1 / 10, start, 0]]
+    next_rss = start
     rss = []
     while time.monotonic() - start < args.duration:
         now = time.monotonic()
-        if now >= next_cam:
-            msg = cams[sent_cam % len(cams)]
-            msg.header.stamp = peer.node.get_clock().now().to_msg()
-            source_pub.publish(msg)
-            sent_cam += 1
-            next_cam += 1 / 15
-        if now >= next_lid:
-            msg = lids[sent_lid % len(lids)]
-            msg.header.stamp = peer.node.get_clock().now().to_msg()
-            target_pub.publish(msg)
-            sent_lid += 1
-            next_lid += 1 / 10
+        for stream in streams:
+            pub, frames, period, due, sent = stream
+            if now >= due:
+                msg = frames[sent % len(frames)]
+                msg.header.stamp = peer.node.get_clock().now().to_msg()
+                pub.publish(msg)
+                stream[3:] = [due + period, sent + 1]
         if now >= next_rss:
             rss.append((now - start, proc.memory_info().rss / 2**20))
             next_rss += 10.0
-        time.sleep(max(0.0, min(next_cam, next_lid) - time.monotonic()))
+        time.sleep(max(0.0, min(s[3] for s in streams) - time.monotonic()))
     time.sleep(8.0)
     rss.append((time.monotonic() - start, proc.memory_info().rss / 2**20))
     arrivals = peer.arrivals['/vrhcf_register/transform']
     latency = [arrivals[i] - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
                for i, m in enumerate(transforms)]
     values = {kv.key: kv.value for kv in diags[-1].status[0].values}
-    print(f"preset={values['preset']} published camera {sent_cam} lidar {sent_lid}; received "
+    print(f"preset={values['preset']} published camera {streams[0][4]} lidar {streams[1][4]}; "
+          f"received "
           f"{values['source_received']}/{values['target_received']}; pairs {values['pairs']} "
           f"registered {values['pairs_registered']} accepted {values['pairs_accepted']} "
           f"dropped_stale {values['pairs_dropped_stale']} "

@@ -14,7 +14,9 @@ Input is a normalized spherical voxel grid `(B, R, Lat, Lon)`: radial shells fir
    widen the receptive field with dilation instead of stride: dilation doubles after every other
    body layer and after every head layer (1, 2, 2, 4 | 4, 8, 16 for the paper preset), capped so
    that no kernel reaches further than the grid is wide.
-3. Max-pool over `(Lat, Lon)` and L2-normalize -> `(B, D)`.
+3. Max-pool over `(Lat, Lon)` and L2-normalize -> `(B, D)` (`pooling='lat_lon'`, the paper);
+   or, with `pooling='longitude'` (the `fast` preset), max-pool over longitude only and a
+   linear layer over the `D x Lat` map, so latitude (measured from the LRF's normal) is kept.
 
 How `channels_2d` is split: at least two body layers are kept where there are that many, and up
 to two of the trailing layers form the linear head (`min(2, len - 2)`). For the paper preset
