@@ -47,7 +47,7 @@ def main() -> int:
     import torch
 
     from vrhcf_core import Registrar, RegistrationConfig
-    from vrhcf_core.metrics import rotation_error_deg, translation_error_m
+    from vrhcf_core.eval.metrics import rotation_error_deg, translation_error_m
 
     torch.set_num_threads(args.threads)
     config = RegistrationConfig.preset(args.preset)

@@ -35,7 +35,7 @@ def main() -> int:
     parser.add_argument('--pairs', type=int, default=6, help='pairs per category')
     parser.add_argument('--scenarios', default='kinect-sfm,kinect-lidar')
     parser.add_argument('--seed', type=int, default=777,
-                        help='suite seed (the bench uses vrhcf_core.bench.SUITE_SEED)')
+                        help='suite seed (the bench uses vrhcf_core.eval.bench.SUITE_SEED)')
     parser.add_argument('--change', default='{}',
                         help='JSON stage overrides, e.g. \'{"keypoints": {"spacing_m": 0.1}}\'')
     parser.add_argument('--weights', default=None)
@@ -46,9 +46,9 @@ def main() -> int:
     from scipy.spatial import cKDTree
     import torch
 
-    from vrhcf_core.bench import make_suite
     from vrhcf_core.config import RegistrationConfig
-    from vrhcf_core.metrics import registration_errors
+    from vrhcf_core.eval.bench import make_suite
+    from vrhcf_core.eval.metrics import registration_errors
     from vrhcf_core.registrar import Registrar
     from vrhcf_core.transforms import apply_transform
 

@@ -1,6 +1,8 @@
 """Shared pytest setup: ROS isolation and small deterministic fixtures."""
 import os
+from pathlib import Path
 import random
+import sys
 
 import numpy as np
 import pytest
@@ -10,6 +12,9 @@ import pytest
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(1, 100)))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+
+# Test doubles and ROS helpers shared by the layers (core/, adapters/, ros/) live in support/.
+sys.path.insert(0, str(Path(__file__).resolve().parent / 'support'))
 
 
 @pytest.fixture

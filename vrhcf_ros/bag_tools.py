@@ -47,7 +47,7 @@ import numpy as np
 
 from msg_adapters.pointcloud2 import FLOAT32, UINT16, pack_rgb
 from msg_adapters.transforms import matrix_to_quaternion
-from vrhcf_core.bag_pairs import (
+from vrhcf_core.eval.bag_dataset import (
     CUSTOM_GT_TOPIC,
     CUSTOM_SCENARIO,
     CUSTOM_SOURCE_TOPIC,

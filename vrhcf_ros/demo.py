@@ -32,7 +32,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from vrhcf_core.bag_pairs import GroundTruth, open_bag, read_cloud
+from vrhcf_core.eval.bag_dataset import GroundTruth, open_bag, read_cloud
 from vrhcf_ros.bag_tools import SimBagSpec, write_sim_bag
 from vrhcf_ros.regression import Collector, RegressionReport, run_regression
 
@@ -64,7 +64,7 @@ def _rpy_deg(R: np.ndarray) -> np.ndarray:
 
 
 def _errors(T: np.ndarray, T_gt: np.ndarray) -> Tuple[float, float]:
-    from vrhcf_core.metrics import rotation_error_deg, translation_error_m
+    from vrhcf_core.eval.metrics import rotation_error_deg, translation_error_m
 
     return (float(rotation_error_deg(T[:3, :3], T_gt[:3, :3])),
             float(translation_error_m(T[:3, 3], T_gt[:3, 3])))
@@ -118,7 +118,7 @@ def per_pair_transforms(bag: Path, report: RegressionReport,
 
 
 def _source_log_times(bag: Path, topic: str) -> Dict[int, int]:
-    from vrhcf_core.bag_pairs import header_from_cdr
+    from vrhcf_core.eval.bag_dataset import header_from_cdr
 
     with contextlib.closing(open_bag(bag)) as reader:
         connections = [c for c in reader.connections if c.topic == topic]

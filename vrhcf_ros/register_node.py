@@ -73,8 +73,8 @@ from msg_adapters import (
     validate_rigid,
     xyz_to_pointcloud2,
 )
+from vrhcf_core.calibration import CalibrationEstimate, ExtrinsicCalibrator, save_calibration
 from vrhcf_ros import params as node_params
-from vrhcf_ros.calibration import CalibrationEstimate, ExtrinsicCalibrator, save_calibration
 from vrhcf_ros.pairing import ApproximateTimePairer, Pair
 from vrhcf_ros.worker import LatestWinsWorker
 

@@ -34,7 +34,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 import numpy as np
 
 from msg_adapters import pointcloud2_to_xyz, transform_to_matrix
-from vrhcf_core.bag_pairs import (
+from vrhcf_core.eval.bag_dataset import (
     CUSTOM_GT_TOPIC,
     CUSTOM_SOURCE_TOPIC,
     CUSTOM_TARGET_TOPIC,
@@ -44,7 +44,7 @@ from vrhcf_core.bag_pairs import (
     header_from_cdr,
     open_bag,
 )
-from vrhcf_core.metrics import registration_success, rotation_error_deg, translation_error_m
+from vrhcf_core.eval.metrics import registration_success, rotation_error_deg, translation_error_m
 
 LOGGER = logging.getLogger('vrhcf_ros.regression')
 NODE_NAME = 'vrhcf_register'

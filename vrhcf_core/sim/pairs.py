@@ -376,7 +376,7 @@ def write_pairs(output_dir: str | Path, *, scenario: str, num_pairs: int, seed: 
 
     Pair i uses room `pair_seed(seed, i)` and is named f'{i:04d}_room<seed>'. difficulty
     'easy' | 'hard' | 'mixed' (even i easy, odd i hard). Returns the pair folders. Read them
-    back with `vrhcf_core.datasets.ThreeDCSRDataset(output_dir)`.
+    back with `vrhcf_core.eval.datasets.ThreeDCSRDataset(output_dir)`.
     """
     if num_pairs < 0:
         raise ValueError(f'num_pairs must be >= 0, got {num_pairs}')

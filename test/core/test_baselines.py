@@ -1,0 +1,46 @@
+"""Baselines behind the Registrar interface recover a same-source transform."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vrhcf_core.eval.baselines import FpfhFgr, FpfhRansac, IcpFromIdentity, make_method
+from vrhcf_core.eval.metrics import rotation_error_deg, translation_error_m
+from vrhcf_core.transforms import apply_transform, make_transform, random_transform
+
+FIXTURES = Path(__file__).resolve().parents[1] / 'fixtures'
+
+
+@pytest.fixture(scope='module')
+def office():
+    with np.load(FIXTURES / 'kinect_frames.npz') as data:
+        xyz = data['office1_xyz'].reshape(-1, 3)
+    return xyz[np.all(np.isfinite(xyz), axis=1)]
+
+
+@pytest.mark.parametrize('method', [FpfhRansac, FpfhFgr])
+def test_fpfh_baselines_recover_a_rotated_noisy_copy(office, method):
+    rng = np.random.default_rng(0)
+    T = random_transform(rng, max_angle_deg=90.0, max_translation_m=0.5)
+    target = apply_transform(office + rng.normal(0.0, 0.003, office.shape), T)
+    result = method(voxel_size_m=0.05).register(office, target)
+    R = result.transformation
+    assert rotation_error_deg(R[:3, :3], T[:3, :3]) < 3.0
+    assert translation_error_m(R[:3, 3], T[:3, 3]) < 0.1
+    assert result.converged and {'feature_total', 'pose_total', 'total'} <= set(result.timings)
+    assert result.kept_mask.shape == (result.num_correspondences,)
+
+
+def test_icp_from_identity_only_fixes_small_offsets(office):
+    small = make_transform(np.eye(3), np.array([0.03, -0.02, 0.01]))
+    result = IcpFromIdentity(voxel_size_m=0.03).register(office, apply_transform(office, small))
+    assert translation_error_m(result.transformation[:3, 3], small[:3, 3]) < 0.01
+
+
+def test_make_method_names():
+    assert make_method('fpfh-ransac').name == 'fpfh-ransac'
+    assert make_method('vrhcf:handcrafted').config.name == 'handcrafted'
+    with pytest.raises(ValueError, match='unknown'):
+        make_method('teaser')
+    with pytest.raises(ValueError, match='voxel_size_m'):
+        FpfhRansac(voxel_size_m=0.0)

@@ -1,0 +1,92 @@
+"""`vrhcf register`: contracted JSON fields, plots, exit codes and one-line errors."""
+import json
+from pathlib import Path
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from vrhcf_core.cli import main
+from vrhcf_core.io import CloudFileError, read_point_cloud, write_matrix
+from vrhcf_core.transforms import apply_transform, random_transform
+
+FIXTURES = Path(__file__).resolve().parents[1] / 'fixtures'
+
+
+@pytest.fixture(scope='module')
+def pair_files(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp('pair')
+    with np.load(FIXTURES / 'kinect_frames.npz') as data:
+        xyz = data['office1_xyz'].reshape(-1, 3)
+    source = xyz[np.all(np.isfinite(xyz), axis=1)]
+    rng = np.random.default_rng(1)
+    T = random_transform(rng, max_angle_deg=90.0, max_translation_m=0.5)
+    target = apply_transform(source + rng.normal(0, 0.003, source.shape), T)
+    np.save(tmp / 'source.npy', source)
+    np.savetxt(tmp / 'target.xyz', target, fmt='%.6f')
+    write_matrix(tmp / 'T.txt', T)
+    return tmp
+
+
+def test_register_writes_contracted_json_and_plot(pair_files, capsys):
+    out, plot = pair_files / 'result.json', pair_files / 'result.png'
+    code = main(['register', str(pair_files / 'source.npy'), str(pair_files / 'target.xyz'),
+                 '--preset', 'handcrafted', '--output', str(out), '--plot', str(plot),
+                 '--gt', str(pair_files / 'T.txt')])
+    assert code == 0
+    report = json.loads(out.read_text())
+    for key in ('transformation', 'converged', 'fitness', 'num_correspondences', 'num_inliers',
+                'timings', 'rre_deg', 'rte_m', 'success'):
+        assert key in report, key
+    assert np.asarray(report['transformation']).shape == (4, 4)
+    assert report['success'] and report['rre_deg'] < 5.0 and report['rte_m'] < 0.1
+    assert json.loads(capsys.readouterr().out) == report  # the same JSON goes to stdout
+    assert plot.stat().st_size > 20_000 and plot.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+
+
+@pytest.mark.parametrize('content, message', [
+    (None, 'no such file'),
+    ('', 'empty'),
+    ('1 2\n3 4\n', 'N x >=3'),
+    ('nan nan nan\nnan nan nan\n', 'finite'),
+    ('a b c\n', 'cannot read'),
+])
+def test_bad_input_exits_nonzero_with_one_clear_line(tmp_path, pair_files, content, message):
+    bad = tmp_path / 'bad.xyz'
+    if content is not None:
+        bad.write_text(content)
+    proc = subprocess.run([sys.executable, '-m', 'vrhcf_core.cli', 'register', str(bad),
+                           str(pair_files / 'target.xyz'), '--preset', 'handcrafted'],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith('vrhcf: error:') and str(bad) in lines[0]
+    assert message in lines[0].lower() or message in lines[0]
+    assert proc.stdout == ''
+
+
+def test_unknown_suffix_and_bad_matrix_are_named(tmp_path):
+    weird = tmp_path / 'cloud.bin'
+    weird.write_bytes(b'\x00' * 12)
+    with pytest.raises(CloudFileError, match='unsupported'):
+        read_point_cloud(weird)
+    from vrhcf_core.io import read_matrix
+
+    bad = tmp_path / 'T.txt'
+    bad.write_text('1 0 0\n0 1 0\n')
+    with pytest.raises(CloudFileError, match='16 numbers'):
+        read_matrix(bad)
+
+
+def test_network_preset_without_weights_is_a_clear_error(pair_files, capsys, monkeypatch,
+                                                         tmp_path):
+    import vrhcf_core.weights as weights
+
+    monkeypatch.setattr(weights, 'shipped_weights_path',
+                        lambda preset: tmp_path / f'{preset}.safetensors')
+    code = main(['register', str(pair_files / 'source.npy'), str(pair_files / 'target.xyz'),
+                 '--preset', 'paper'])
+    assert code == 2
+    assert 'vrhcf train' in capsys.readouterr().err

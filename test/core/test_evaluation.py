@@ -1,0 +1,84 @@
+"""The evaluation harness: constructed summaries, `vrhcf eval` and `vrhcf bench --quick`."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from vrhcf_core.cli import main
+from vrhcf_core.eval.evaluation import PairRecord, markdown_table, summarize_records
+
+
+def record(method, category, re, te, ir=0.5, mir=0.1, total=1.0):
+    return PairRecord(method=method, pair=f'{category}/{re}', category=category, re_deg=re,
+                      te_m=te, success=re <= 15 and te <= 0.3, inlier_ratio=ir,
+                      match_inlier_ratio=mir, converged=True, num_correspondences=10,
+                      time_feature_s=0.4 * total, time_pose_s=0.6 * total, time_total_s=total)
+
+
+def test_summary_follows_the_paper_definitions():
+    records = [record('a', 'x/easy', 1.0, 0.1), record('a', 'x/easy', 20.0, 0.1, mir=0.01),
+               record('a', 'x/hard', 3.0, 0.5, ir=0.0), record('a', 'x/hard', 5.0, 0.2, ir=1.0)]
+    summary = summarize_records(records)['a']
+    assert summary['x/easy']['RR'] == 0.5 and summary['x/hard']['RR'] == 0.5
+    overall = summary['overall']
+    assert overall['RR'] == 0.5
+    assert overall['RE_deg'] == pytest.approx(3.0)  # mean over the successful pairs only
+    assert overall['TE_m'] == pytest.approx(0.15)
+    assert overall['FMR'] == pytest.approx(0.75)  # raw-match IR > 0.05 in 3 of 4
+    assert overall['IR'] == pytest.approx(0.5)
+    table = markdown_table(summarize_records(records))
+    assert '| a | 50.0 | 50.0 | 50.0 |' in table
+
+
+@pytest.fixture(scope='module')
+def tiny_3dcsr(tmp_path_factory):
+    root = tmp_path_factory.mktemp('3dcsr')
+    assert main(['simulate', '--scenario', 'kinect-sfm', '--pairs', '2', '--seed', '3',
+                 '--output', str(root), '--difficulty', 'mixed']) == 0
+    return root
+
+
+def test_vrhcf_eval_writes_report_table_and_plots(tiny_3dcsr, tmp_path):
+    out, md, plots = tmp_path / 'r.json', tmp_path / 'r.md', tmp_path / 'plots'
+    code = main(['eval', '--dataset', '3dcsr', '--root', str(tiny_3dcsr), '--method',
+                 'vrhcf:handcrafted', '--method', 'icp', '--output', str(out), '--markdown',
+                 str(md), '--plots', str(plots)])
+    assert code == 0
+    report = json.loads(out.read_text())
+    assert set(report['summary']) == {'vrhcf:handcrafted', 'icp'}
+    assert len(report['records']) == 4
+    for per in report['summary'].values():
+        assert {'kinect_sfm/easy', 'kinect_sfm/hard', 'overall'} <= set(per)
+        assert 0.0 <= per['overall']['RR'] <= 1.0
+        assert per['overall']['time_total_s'] > 0
+    for rec in report['records']:
+        assert math.isfinite(rec['re_deg']) and rec['error'] == ''
+    assert 'overall RR %' in md.read_text()
+    assert (plots / 'error_cdf.png').stat().st_size > 10_000
+    assert (plots / 'runtime.png').stat().st_size > 10_000
+
+
+def test_vrhcf_eval_rejects_an_empty_dataset(tmp_path, capsys):
+    assert main(['eval', '--dataset', '3dcsr', '--root', str(tmp_path)]) == 2
+    assert 'vrhcf: error:' in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_vrhcf_bench_quick_compares_methods_on_identical_pairs(tmp_path):
+    out = tmp_path / 'bench.json'
+    code = main(['bench', '--quick', '--output', str(out), '--markdown', str(tmp_path / 'b.md'),
+                 '--plots', str(tmp_path)])
+    assert code == 0
+    report = json.loads(out.read_text())
+    methods = list(report['summary'])
+    assert any(m.startswith('fpfh-ransac') for m in methods)
+    assert any(m.startswith('fpfh-fgr') for m in methods)
+    assert any(m.startswith('icp') for m in methods)
+    assert sum('ablation' in m for m in methods) >= 3
+    pairs = {}
+    for rec in report['records']:
+        pairs.setdefault(rec['method'], set()).add(rec['pair'])
+    assert len({frozenset(p) for p in pairs.values()}) == 1  # identical pairs for every method
+    assert len(next(iter(pairs.values()))) == 4  # 2 scenarios x 2 difficulties x 1 pair
+    assert np.isfinite([report['wall_time_s']]).all()

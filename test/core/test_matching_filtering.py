@@ -1,0 +1,233 @@
+"""Descriptor matching (SCG, MNN, NN) and correspondence filtering (HCF, seeded, SC2, none)."""
+import numpy as np
+import pytest
+from scipy.special import logsumexp
+
+from vrhcf_core import matching
+from vrhcf_core.eval.metrics import registration_errors
+from vrhcf_core.filtering import filter_correspondences, hierarchical_layers
+from vrhcf_core.matching import match_descriptors
+from vrhcf_core.pose import weighted_svd
+from vrhcf_core.transforms import apply_transform, random_transform
+
+# --------------------------------------------------------------------------- matching
+
+
+def _permuted_descriptors(rng, count=300, dim=32, noise=0.25):
+    source = rng.normal(size=(count, dim))
+    source /= np.linalg.norm(source, axis=1, keepdims=True)
+    perm = rng.permutation(count)  # target row j describes source keypoint perm[j]
+    target = source[perm] + rng.normal(0.0, noise / np.sqrt(dim), (count, dim))
+    truth = np.empty(count, dtype=np.int64)
+    truth[perm] = np.arange(count)  # source i <-> target truth[i]
+    return source, 3.0 * target, truth  # any descriptor scale is accepted
+
+
+def _dual_softmax_reference(source, target, temperature):
+    """Dense float64 ``softmax_rows(S / T) * softmax_cols(S / T)``."""
+    s = source / np.linalg.norm(source, axis=1, keepdims=True)
+    t = target / np.linalg.norm(target, axis=1, keepdims=True)
+    logits = (s @ t.T) / temperature
+    log_p = 2.0 * logits - logsumexp(logits, axis=1, keepdims=True)
+    log_p -= logsumexp(logits, axis=0, keepdims=True)
+    return np.exp(log_p)
+
+
+def test_scg_recovers_permutation_and_respects_top_k(rng):
+    source, target, truth = _permuted_descriptors(rng)
+    pairs, scores = match_descriptors(source, target)
+    assert pairs.dtype == np.int64 and pairs.shape == (300, 2)  # default top_k = Ks
+    assert scores.dtype == np.float32 and scores.shape == (300,)
+    assert np.all(np.diff(scores) <= 0.0)
+    correct = truth[pairs[:, 0]] == pairs[:, 1]
+    assert correct.mean() > 0.9
+    pairs_k, scores_k = match_descriptors(source, target, top_k=120)
+    assert pairs_k.shape == (120, 2) and scores_k.shape == (120,)
+    np.testing.assert_array_equal(pairs_k, pairs[:120])
+    # The most confident pairs are the cleanest.
+    assert (truth[pairs_k[:, 0]] == pairs_k[:, 1]).mean() >= correct.mean()
+    # Global Top-k: asking for more than Ks gives one-to-many correspondences.
+    pairs_many, _ = match_descriptors(source, target, top_k=900)
+    assert pairs_many.shape == (900, 2)
+    assert np.unique(pairs_many[:, 0]).size < 900
+    assert np.unique(pairs_many, axis=0).shape[0] == 900
+
+
+@pytest.mark.parametrize('temperature', [0.1, 1.0, 0.01])  # 0.01: the log-sum-exp path
+def test_scg_equals_dense_dual_softmax_top_k(rng, monkeypatch, temperature):
+    source = rng.normal(size=(37, 8))
+    target = rng.normal(size=(53, 8))
+    P = _dual_softmax_reference(source, target, temperature)
+    flat = np.argsort(-P.ravel(), kind='stable')[:60]
+    expected = set(zip(*np.unravel_index(flat, P.shape)))
+    # Tiny blocks force the chunked merge path.
+    monkeypatch.setattr(matching, '_BLOCK_ELEMENTS', 100)
+    pairs, scores = match_descriptors(source, target, top_k=60, temperature=temperature)
+    assert set(map(tuple, pairs.tolist())) == expected
+    np.testing.assert_allclose(scores, P[pairs[:, 0], pairs[:, 1]], rtol=1e-3, atol=1e-12)
+    monkeypatch.undo()
+    pairs_one_block, _ = match_descriptors(source, target, top_k=60, temperature=temperature)
+    np.testing.assert_array_equal(pairs_one_block, pairs)
+
+
+def test_scg_temperature_changes_ranking(rng):
+    source = rng.normal(size=(40, 8))
+    target = rng.normal(size=(40, 8))
+    sharp, _ = match_descriptors(source, target, top_k=40, temperature=0.02)
+    flat, _ = match_descriptors(source, target, top_k=40, temperature=5.0)
+    assert set(map(tuple, sharp.tolist())) != set(map(tuple, flat.tolist()))
+
+
+def _brute_force_similarity(source, target):
+    s = source / np.linalg.norm(source, axis=1, keepdims=True)
+    t = target / np.linalg.norm(target, axis=1, keepdims=True)
+    return s @ t.T
+
+
+def test_mnn_is_mutual(rng, monkeypatch):
+    source = rng.normal(size=(80, 16))
+    target = rng.normal(size=(120, 16))
+    sim = _brute_force_similarity(source, target)
+    forward = sim.argmax(axis=1)
+    backward = sim.argmax(axis=0)
+    expected = [(i, forward[i]) for i in range(80) if backward[forward[i]] == i]
+    monkeypatch.setattr(matching, '_BLOCK_ELEMENTS', 64)
+    pairs, scores = match_descriptors(source, target, method='mnn')
+    assert [tuple(p) for p in pairs.tolist()] == expected
+    assert 0 < len(expected) < 80
+    np.testing.assert_allclose(scores, sim[pairs[:, 0], pairs[:, 1]], rtol=1e-5)
+    # Mutual: each target appears once.
+    assert np.unique(pairs[:, 1]).size == pairs.shape[0]
+
+
+def test_nn_gives_one_match_per_source(rng):
+    source = rng.normal(size=(70, 16))
+    target = rng.normal(size=(50, 16))
+    pairs, scores = match_descriptors(source, target, method='nn')
+    sim = _brute_force_similarity(source, target)
+    np.testing.assert_array_equal(pairs[:, 0], np.arange(70))
+    np.testing.assert_array_equal(pairs[:, 1], sim.argmax(axis=1))
+    np.testing.assert_allclose(scores, sim.max(axis=1), rtol=1e-5)
+    capped, capped_scores = match_descriptors(source, target, method='nn', top_k=10)
+    assert capped.shape == (10, 2)
+    assert np.all(np.diff(capped[:, 0]) > 0)
+    assert capped_scores.min() >= np.sort(sim.max(axis=1))[-10] - 1e-6
+
+
+def test_matching_rejects_bad_input(rng):
+    desc = rng.normal(size=(10, 8))
+    with pytest.raises(ValueError, match='method'):
+        match_descriptors(desc, desc, method='sinkhorn')
+    with pytest.raises(ValueError, match='dimension'):
+        match_descriptors(desc, desc[:, :4])
+    with pytest.raises(ValueError, match='temperature'):
+        match_descriptors(desc, desc, temperature=0.0)
+    with pytest.raises(ValueError, match='source_desc'):
+        match_descriptors(np.zeros((0, 8)), desc)
+    pairs, scores = match_descriptors(desc, desc, top_k=0)
+    assert pairs.shape == (0, 2) and scores.shape == (0,)
+
+
+# --------------------------------------------------------------------------- filtering
+
+
+def _outlier_correspondences(rng, count=2000, outlier_fraction=0.95, noise_m=(0.01, 0.02),
+                             box_m=4.0):
+    """Inliers with 1-2 cm noise, outliers uniform in a ``box_m`` cube around the target."""
+    T = random_transform(rng, max_angle_deg=180.0, max_translation_m=2.0)
+    num_inliers = int(round(count * (1.0 - outlier_fraction)))
+    source = rng.uniform(-box_m / 2, box_m / 2, (count, 3))
+    target = apply_transform(source, T)
+    sigma = rng.uniform(noise_m[0], noise_m[1], (num_inliers, 1)) / np.sqrt(3.0)
+    target[:num_inliers] += rng.normal(size=(num_inliers, 3)) * sigma
+    target[num_inliers:] = rng.uniform(-box_m / 2, box_m / 2, (count - num_inliers, 3)) + T[:3, 3]
+    is_inlier = np.zeros(count, dtype=bool)
+    is_inlier[:num_inliers] = True
+    perm = rng.permutation(count)
+    return source[perm], target[perm], is_inlier[perm], T
+
+
+@pytest.mark.parametrize('method', ['hcf', 'seeded', 'sc2'])
+def test_filter_recovers_transform_with_95_percent_outliers(method):
+    rng = np.random.default_rng(2024)
+    source, target, is_inlier, T = _outlier_correspondences(rng)
+    keep, weights = filter_correspondences(source, target, method=method)
+    assert keep.dtype == np.int64 and weights.dtype == np.float32
+    assert keep.shape == weights.shape
+    assert np.all(np.diff(keep) > 0)
+    assert np.all(weights > 0.0) and np.all(weights <= 1.0)
+    precision = is_inlier[keep].mean()
+    recall = is_inlier[keep].sum() / is_inlier.sum()
+    assert precision >= 0.9
+    assert recall >= 0.8
+    re_deg, te_m = registration_errors(weighted_svd(source[keep], target[keep], weights), T)
+    assert re_deg < 2.0 and te_m < 0.05
+    # Without filtering the same data gives a useless pose.
+    re_all, te_all = registration_errors(weighted_svd(source, target), T)
+    assert re_all > 10.0 or te_all > 0.3
+
+
+@pytest.mark.parametrize('method', ['hcf', 'seeded', 'sc2'])
+def test_filter_prefers_largest_consistent_cluster(method):
+    # 60 of the outliers follow a second rigid motion: a consistent but smaller cluster than the
+    # 100 true inliers, which a filter that picks any consistent set would return.
+    rng = np.random.default_rng(31)
+    source, target, is_inlier, T = _outlier_correspondences(rng)
+    distractor = np.nonzero(~is_inlier)[0][:60]
+    target[distractor] = apply_transform(source[distractor], random_transform(rng))
+    keep, weights = filter_correspondences(source, target, method=method)
+    assert is_inlier[keep].mean() >= 0.9
+    assert np.intersect1d(keep, distractor).size == 0
+    re_deg, te_m = registration_errors(weighted_svd(source[keep], target[keep], weights), T)
+    assert re_deg < 2.0 and te_m < 0.05
+
+
+def test_hierarchy_alone_concentrates_inliers():
+    rng = np.random.default_rng(7)
+    source, target, is_inlier, _ = _outlier_correspondences(rng, count=1000,
+                                                            outlier_fraction=0.9)
+    survivors = hierarchical_layers(source, target, num_layers=3, keep_ratio=0.8)
+    assert survivors.shape == (512,)  # ceil(0.8 * ceil(0.8 * ceil(0.8 * 1000)))
+    assert is_inlier[survivors].sum() == is_inlier.sum()  # no inlier lost
+    # Aggressive layers: 1000 -> 400 -> 160 -> 64 -> 26 survivors, all inliers.
+    few = hierarchical_layers(source, target, num_layers=4, keep_ratio=0.4)
+    assert few.size == 26
+    assert is_inlier[few].mean() == 1.0
+    # A single random ranking would keep ~10 % inliers; zero layers keep everything.
+    assert hierarchical_layers(source, target, num_layers=0).size == 1000
+    assert hierarchical_layers(source, target, num_layers=5, keep_ratio=0.1,
+                               min_keep=30).size == 30
+
+
+def test_filter_none_keeps_everything(rng):
+    source, target, _, _ = _outlier_correspondences(rng, count=200)
+    keep, weights = filter_correspondences(source, target, method='none')
+    np.testing.assert_array_equal(keep, np.arange(200))
+    np.testing.assert_array_equal(weights, np.ones(200, dtype=np.float32))
+
+
+def test_filter_small_and_clean_inputs(rng):
+    source = rng.uniform(-1.0, 1.0, (2, 3))
+    for method in ('hcf', 'seeded', 'sc2'):
+        keep, weights = filter_correspondences(source, source, method=method)
+        assert keep.size == 0 and weights.size == 0
+    # Clean correspondences (fewer than the seeded consensus size of 200): all kept.
+    clean = rng.uniform(-1.0, 1.0, (40, 3))
+    T = random_transform(rng)
+    for method in ('hcf', 'seeded', 'sc2'):
+        keep, _ = filter_correspondences(clean, apply_transform(clean, T), method=method)
+        np.testing.assert_array_equal(keep, np.arange(40))
+
+
+def test_filter_rejects_bad_input(rng):
+    points = rng.uniform(size=(10, 3))
+    with pytest.raises(ValueError, match='method'):
+        filter_correspondences(points, points, method='ransac')
+    with pytest.raises(ValueError, match='keep_ratio'):
+        filter_correspondences(points, points, keep_ratio=0.0)
+    with pytest.raises(ValueError, match='sigma_d_m'):
+        filter_correspondences(points, points, sigma_d_m=-0.1)
+    with pytest.raises(ValueError, match='same shape'):
+        filter_correspondences(points, points[:5])
+    with pytest.raises(ValueError, match='finite'):
+        filter_correspondences(np.full((10, 3), np.nan), points)

@@ -1,0 +1,161 @@
+"""Pose estimation: weighted SVD, RANSAC on correspondences, ICP refinement, inlier counting."""
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from vrhcf_core.eval.metrics import registration_errors
+from vrhcf_core.pose import count_inliers, ransac_pose, refine_icp, weighted_svd
+from vrhcf_core.transforms import apply_transform, make_transform, random_transform
+
+
+def _clean_pairs(rng, count=50):
+    T = random_transform(rng, max_angle_deg=180.0, max_translation_m=3.0)
+    source = rng.uniform(-2.0, 2.0, (count, 3))
+    return source, apply_transform(source, T), T
+
+
+def test_svd_recovers_random_transform_exactly(rng):
+    for _ in range(5):
+        source, target, T = _clean_pairs(rng)
+        T_est = weighted_svd(source, target)
+        assert T_est.dtype == np.float64
+        np.testing.assert_allclose(T_est, T, atol=1e-10)
+
+
+def test_weighted_svd_ignores_zero_weight_outliers(rng):
+    source, target, T = _clean_pairs(rng, count=30)
+    outliers_source = rng.uniform(-2.0, 2.0, (20, 3))
+    outliers_target = rng.uniform(-2.0, 2.0, (20, 3))
+    all_source = np.vstack([source, outliers_source])
+    all_target = np.vstack([target, outliers_target])
+    weights = np.r_[rng.uniform(0.5, 2.0, 30), np.zeros(20)]
+    np.testing.assert_allclose(weighted_svd(all_source, all_target, weights), T, atol=1e-10)
+    # The same outliers with weight 1 do move the estimate, so the check above is meaningful.
+    re_deg, te_m = registration_errors(weighted_svd(all_source, all_target), T)
+    assert re_deg > 1.0 or te_m > 0.05
+
+
+def test_weighted_svd_uses_weights(rng):
+    # Duplicating a correspondence equals doubling its weight.
+    source = rng.uniform(-1.0, 1.0, (10, 3))
+    target = source + rng.normal(0.0, 0.1, (10, 3))
+    weights = np.ones(10)
+    weights[0] = 2.0
+    duplicated = weighted_svd(np.vstack([source, source[:1]]), np.vstack([target, target[:1]]))
+    np.testing.assert_allclose(weighted_svd(source, target, weights), duplicated, atol=1e-10)
+
+
+def test_reflection_is_corrected(rng):
+    # A mirrored target is fit best by a reflection; Kabsch must return a proper rotation.
+    source = rng.uniform(-1.0, 1.0, (40, 3))
+    target = source * np.array([1.0, 1.0, -1.0])
+    T = weighted_svd(source, target)
+    R = T[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-10)
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-10)
+    # It is the best proper rotation: scipy's align_vectors solves the same problem.
+    source_c = source - source.mean(axis=0)
+    target_c = target - target.mean(axis=0)
+    R_ref, _ = Rotation.align_vectors(target_c, source_c)
+    cost = np.sum((source_c @ R.T - target_c) ** 2)
+    cost_ref = np.sum((source_c @ R_ref.as_matrix().T - target_c) ** 2)
+    assert cost == pytest.approx(cost_ref, rel=1e-9)
+
+
+def test_weighted_svd_rejects_bad_input(rng):
+    source = rng.uniform(size=(5, 3))
+    with pytest.raises(ValueError, match='at least 3'):
+        weighted_svd(source[:2], source[:2])
+    with pytest.raises(ValueError, match='all be zero'):
+        weighted_svd(source, source, np.zeros(5))
+    with pytest.raises(ValueError, match='>= 0'):
+        weighted_svd(source, source, -np.ones(5))
+    with pytest.raises(ValueError, match='shape'):
+        weighted_svd(source, source[:4])
+    with pytest.raises(ValueError, match='weights must have shape'):
+        weighted_svd(source, source, np.ones(4))
+
+
+def test_count_inliers_hand_values():
+    source = np.zeros((4, 3))
+    target = np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.3, 0.0]])
+    mask = count_inliers(source, target, np.eye(4), threshold_m=0.1)
+    assert mask.dtype == bool
+    assert mask.tolist() == [True, True, False, False]
+    T = make_transform(np.eye(3), [0.0, 0.3, 0.0])
+    assert count_inliers(source, target, T, threshold_m=0.1).tolist() == [False] * 3 + [True]
+
+
+def _pairs_with_outliers(rng, count, outlier_fraction, noise_m=0.01):
+    T = random_transform(rng, max_angle_deg=180.0, max_translation_m=1.0)
+    source = rng.uniform(-2.0, 2.0, (count, 3))
+    target = apply_transform(source, T) + rng.normal(0.0, noise_m, (count, 3))
+    is_outlier = rng.uniform(size=count) < outlier_fraction
+    target[is_outlier] = rng.uniform(-2.0, 2.0, (int(is_outlier.sum()), 3))
+    return source, target, ~is_outlier, T
+
+
+def test_ransac_recovers_transform_with_70_percent_outliers(rng):
+    source, target, is_inlier, T = _pairs_with_outliers(rng, 1000, 0.7)
+    T_est, mask = ransac_pose(source, target, max_correspondence_distance=0.05, seed=3)
+    re_deg, te_m = registration_errors(T_est, T)
+    assert re_deg < 2.0 and te_m < 0.05
+    assert mask.shape == (1000,) and mask.dtype == bool
+    assert np.mean(is_inlier[mask]) > 0.95
+    assert mask[is_inlier].mean() > 0.9
+    np.testing.assert_array_equal(
+        mask, count_inliers(source, target, T_est, threshold_m=0.05))
+
+
+def test_ransac_is_deterministic_with_seed(rng):
+    source, target, _, _ = _pairs_with_outliers(rng, 600, 0.7)
+    first, first_mask = ransac_pose(source, target, max_correspondence_distance=0.05, seed=11)
+    for _ in range(3):
+        again, again_mask = ransac_pose(source, target, max_correspondence_distance=0.05,
+                                        seed=11)
+        np.testing.assert_array_equal(again, first)
+        np.testing.assert_array_equal(again_mask, first_mask)
+
+
+def test_ransac_rejects_too_few_correspondences():
+    with pytest.raises(ValueError, match='at least 3'):
+        ransac_pose(np.zeros((2, 3)), np.zeros((2, 3)))
+
+
+def _three_planes(rng, per_plane=1500):
+    """Floor and two walls of a 2 m room corner: a cloud that constrains all six DoF."""
+    a = rng.uniform(0.0, 2.0, (per_plane, 2))
+    floor = np.c_[a, np.zeros(per_plane)]
+    b = rng.uniform(0.0, 2.0, (per_plane, 2))
+    wall_x = np.c_[np.zeros(per_plane), b]
+    c = rng.uniform(0.0, 2.0, (per_plane, 2))
+    wall_y = np.c_[c[:, 0], np.zeros(per_plane), c[:, 1]]
+    return np.vstack([floor, wall_x, wall_y])
+
+
+@pytest.mark.parametrize('point_to_plane', [False, True])
+def test_icp_refines_small_perturbation(rng, point_to_plane):
+    target = _three_planes(rng)
+    T_gt = random_transform(rng, max_angle_deg=180.0, max_translation_m=1.0)
+    # The source is an independent sampling of the same planes, expressed in its own frame.
+    source = apply_transform(_three_planes(rng), np.linalg.inv(T_gt))
+    perturbation = random_transform(rng, max_angle_deg=4.0, max_translation_m=0.08)
+    T_init = perturbation @ T_gt
+    re0, te0 = registration_errors(T_init, T_gt)
+    T_est, fitness, rmse_m = refine_icp(source, target, T_init, max_correspondence_distance=0.2,
+                                        max_iterations=50, point_to_plane=point_to_plane)
+    re_deg, te_m = registration_errors(T_est, T_gt)
+    assert re_deg < 0.5 and te_m < 0.01
+    assert re_deg < re0 / 3 or te_m < te0 / 3
+    assert 0.9 < fitness <= 1.0
+    assert 0.0 <= rmse_m < 0.05
+
+
+def test_icp_rejects_bad_input(rng):
+    cloud = rng.uniform(size=(10, 3))
+    with pytest.raises(ValueError, match='source_cloud'):
+        refine_icp(np.zeros((0, 3)), cloud, np.eye(4), max_correspondence_distance=0.1)
+    with pytest.raises(ValueError, match='T_init'):
+        refine_icp(cloud, cloud, np.eye(3), max_correspondence_distance=0.1)
+    with pytest.raises(ValueError, match='max_correspondence_distance'):
+        refine_icp(cloud, cloud, np.eye(4), max_correspondence_distance=0.0)

@@ -1,0 +1,145 @@
+"""End-to-end checks of the Registrar pipeline, presets and configuration (tolerances only)."""
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vrhcf_core import InputError, Registrar, RegistrationConfig
+from vrhcf_core.config import ConfigError, PreprocessConfig
+from vrhcf_core.eval.metrics import rotation_error_deg, translation_error_m
+from vrhcf_core.transforms import apply_transform, random_transform
+from vrhcf_core.weights import WeightsError
+
+FIXTURES = Path(__file__).resolve().parents[1] / 'fixtures'
+
+
+def kinect_office() -> np.ndarray:
+    """The real office1 Kinect frame from the committed (decimated) fixture, finite points."""
+    with np.load(FIXTURES / 'kinect_frames.npz') as data:
+        name = next(n for n in data.files if n.startswith('office') and n.endswith('_xyz'))
+        xyz = data[name].reshape(-1, 3)
+    return xyz[np.all(np.isfinite(xyz), axis=1)].astype(np.float32)
+
+
+def perturbed_copy(points: np.ndarray, rng: np.random.Generator, *, noise_m: float = 0.005,
+                   keep: float = 0.7):
+    """A rotated, re-sampled, noisy copy of `points`, and its T_target_source."""
+    T = random_transform(rng, max_angle_deg=180.0, max_translation_m=1.0)
+    subset = points[rng.random(len(points)) < keep]
+    noisy = subset + rng.normal(0.0, noise_m, subset.shape)
+    return apply_transform(noisy, T).astype(np.float32), T
+
+
+def errors(result, T_gt):
+    T = result.transformation
+    return rotation_error_deg(T[:3, :3], T_gt[:3, :3]), translation_error_m(T[:3, 3], T_gt[:3, 3])
+
+
+def test_handcrafted_registers_real_kinect_frame_against_perturbed_copy():
+    rng = np.random.default_rng(7)
+    source = kinect_office()
+    assert len(source) > 5000
+    target, T_gt = perturbed_copy(source, rng)
+    source = source[rng.random(len(source)) < 0.7]  # independent re-sampling of the source too
+    result = Registrar(RegistrationConfig.preset('handcrafted')).register(source, target)
+    re, te = errors(result, T_gt)
+    assert result.converged, result.message
+    assert re < 5.0 and te < 0.1, (re, te)
+    assert result.transformation.shape == (4, 4) and result.transformation.dtype == np.float64
+    assert result.num_inliers >= 10
+    assert result.inlier_mask.shape == (result.num_correspondences,)
+    assert result.correspondences.shape == (result.num_correspondences, 2)
+    assert {'total', 'descriptor', 'matching', 'filtering', 'pose'} <= set(result.timings)
+
+
+def test_same_seed_gives_same_transform():
+    rng = np.random.default_rng(3)
+    source = kinect_office()
+    target, _ = perturbed_copy(source, rng)
+    config = RegistrationConfig.preset('handcrafted', seed=11)
+    first = Registrar(config).register(source, target).transformation
+    second = Registrar(config).register(source, target).transformation
+    np.testing.assert_array_equal(first, second)
+
+
+def test_unusable_input_raises_input_error_naming_the_cloud():
+    registrar = Registrar(RegistrationConfig.preset('handcrafted'))
+    good = np.random.default_rng(0).uniform(-1, 1, (500, 3))
+    with pytest.raises(InputError, match='source'):
+        registrar.register(np.full((10, 3), np.nan), good)
+    with pytest.raises(InputError, match='target'):
+        registrar.register(good, np.zeros((10, 2)))
+
+
+def test_too_few_points_is_a_non_converged_result_not_an_exception():
+    registrar = Registrar(RegistrationConfig.preset('handcrafted'))
+    rng = np.random.default_rng(0)
+    result = registrar.register(rng.uniform(-1, 1, (5, 3)), rng.uniform(-1, 1, (500, 3)))
+    assert not result.converged
+    assert 'too few points' in result.message
+    np.testing.assert_array_equal(result.transformation, np.eye(4))
+
+
+def test_unrelated_clouds_do_not_converge_with_strict_acceptance():
+    rng = np.random.default_rng(5)
+    config = RegistrationConfig.preset('handcrafted')
+    config = replace(config, acceptance=replace(config.acceptance, min_inliers=40))
+    source = rng.uniform(-2, 2, (6000, 3))  # structureless noise, no true correspondences
+    target = rng.uniform(-2, 2, (6000, 3))
+    result = Registrar(config).register(source, target)
+    assert not result.converged
+    assert 'correspondences' in result.message
+
+
+def test_network_preset_without_shipped_weights_refuses_clearly(tmp_path, monkeypatch):
+    import vrhcf_core.weights as weights
+
+    monkeypatch.setattr(weights, 'shipped_weights_path',
+                        lambda preset: tmp_path / f'{preset}.safetensors')
+    with pytest.raises(WeightsError, match='vrhcf train'):
+        Registrar(RegistrationConfig.preset('paper'), device='cpu')
+
+
+def test_network_preset_runs_with_explicit_weights(tmp_path):
+    from vrhcf_core.registrar import build_network
+    from vrhcf_core.weights import save_weights
+
+    config = RegistrationConfig.preset('fast')
+    path = tmp_path / 'random.safetensors'
+    save_weights(build_network(config), path, metadata={'note': 'random init for a shape test'})
+    source = kinect_office()
+    result = Registrar(config, device='cpu', weights=path).register(source, source)
+    assert result.source_keypoints.shape[1] == 3
+    assert result.num_correspondences > 0
+
+
+def test_presets_exist_and_paper_uses_authors_sizes():
+    assert set(RegistrationConfig.preset_names()) >= {'paper', 'fast', 'handcrafted'}
+    paper = RegistrationConfig.preset('paper')
+    assert paper.voxel_grid.grid == (15, 20, 40)
+    assert paper.keypoints.num_keypoints == 5000
+    assert paper.patches.radius_m == pytest.approx(0.3)
+    assert paper.patches.num_points == 2048
+    assert paper.network.channels_3d == (8, 16, 32, 64, 64, 128, 128)
+    with pytest.raises(ConfigError, match='unknown'):
+        RegistrationConfig.preset('nope')
+
+
+@pytest.mark.parametrize('kwargs, field', [
+    ({'voxel_size_m': -1.0}, 'voxel_size_m'),
+    ({'min_range_m': 2.0, 'max_range_m': 1.0}, 'max_range_m'),
+    ({'crop_min': (0, 0, 0), 'crop_max': (1, -1, 1)}, 'crop_max'),
+    ({'max_points': -5}, 'max_points'),
+])
+def test_config_validation_names_the_field(kwargs, field):
+    with pytest.raises(ConfigError, match=field):
+        PreprocessConfig(**kwargs)
+
+
+def test_with_stage_changes_only_that_stage():
+    base = RegistrationConfig.preset('fast')
+    changed = base.with_stage(matching={'method': 'mnn'})
+    assert changed.matching.method == 'mnn'
+    assert changed.filtering == base.filtering and base.matching.method == 'scg'
+    assert RegistrationConfig.from_dict(changed.to_dict()) == changed

@@ -1,0 +1,176 @@
+"""The node as a process: ready in time, SIGINT/SIGTERM end it cleanly, also mid-registration."""
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from ros_support import (
+    LATCHED,
+    NODE,
+    SOURCE_FRAME,
+    TARGET_FRAME,
+    Peer,
+    cloud_msg,
+    ros_env,
+    small_clouds,
+    stamp_now,
+)
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+
+pytestmark = pytest.mark.ros
+
+READY_LIMIT_S = 15.0
+DEFAULTS_FILE = Path(__file__).resolve().parents[2] / 'config' / 'register_node.yaml'
+EXIT_LIMIT_S = 5.0
+
+# The real registrar (default preset), wrapped so that each registration keeps the CPU busy for
+# a long time in Python and in numpy: a signal must still end the process promptly.
+SLOW_NODE = """
+import sys, time
+import numpy as np
+from vrhcf_core import Registrar
+
+class Slow:
+    def __init__(self, config, *, device, weights):
+        self.inner = Registrar(config, device=device, weights=weights)
+        self.device = self.inner.device
+
+    def register(self, source, target):
+        print('registration started', flush=True)
+        result = self.inner.register(source, target)
+        end = time.monotonic() + 60.0
+        while time.monotonic() < end:
+            np.linalg.svd(np.random.default_rng(0).normal(size=(200, 200)))
+        return result
+
+from vrhcf_ros.register_node import main
+sys.exit(main(sys.argv, registrar_factory=Slow))
+"""
+
+
+class NodeProcess:
+    """A node subprocess whose output is collected by a thread."""
+
+    def __init__(self, command, *, env=None):
+        self.started = time.monotonic()
+        self.process = subprocess.Popen(command, env=env or ros_env(), stdout=subprocess.PIPE,
+                                        stderr=subprocess.STDOUT, text=True)
+        self.lines = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        for line in self.process.stdout:
+            self.lines.append(line)
+
+    @property
+    def output(self):
+        return ''.join(self.lines)
+
+    def wait_for_line(self, text, timeout_s):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(text in line for line in self.lines):
+                return True
+            if self.process.poll() is not None:
+                break
+            time.sleep(0.05)
+        return any(text in line for line in self.lines)
+
+    def stop(self, sig):
+        """Send ``sig``; return (exit status, seconds until exit)."""
+        sent = time.monotonic()
+        self.process.send_signal(sig)
+        try:
+            status = self.process.wait(EXIT_LIMIT_S + 10.0)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
+            raise AssertionError(f'no exit after {sig!r}; output:\n{self.output}') from None
+        self._reader.join(2.0)
+        return status, time.monotonic() - sent
+
+    def kill(self):
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+
+
+def console_script():
+    script = Path(sys.executable).parent / 'register_node'
+    if script.exists():
+        return [str(script)]
+    return [sys.executable, '-m', 'vrhcf_ros.register_node']
+
+
+@pytest.fixture
+def peer():
+    peer = Peer('vrhcf_process_test_peer')
+    yield peer
+    peer.close()
+
+
+def wait_ready(node, peer):
+    """Ready = the node logged 'ready' and its ~/register service is reachable."""
+    assert node.wait_for_line('ready:', READY_LIMIT_S + 30.0), node.output
+    client = peer.node.create_client(Trigger, f'{NODE}/register')
+    assert client.wait_for_service(timeout_sec=READY_LIMIT_S), node.output
+    peer.node.destroy_client(client)
+    return time.monotonic() - node.started
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_console_script_ready_and_exits_cleanly(peer, sig):
+    # The shipped defaults file must load through rcl's own YAML parser.
+    node = NodeProcess(console_script() + ['--ros-args', '--params-file', str(DEFAULTS_FILE),
+                                           '-p', 'mode:=on_demand'])
+    try:
+        ready_s = wait_ready(node, peer)
+        assert ready_s < READY_LIMIT_S, f'ready after {ready_s:.1f} s'
+        response = peer.call(Trigger, f'{NODE}/register')
+        assert not response.success and 'no source/target pair' in response.message
+        assert 'range_m=[0.4, 4.5]' in node.output  # source.*_range_m from the file
+        status, exit_s = node.stop(sig)
+    finally:
+        node.kill()
+    assert status == 0, node.output
+    assert exit_s < EXIT_LIMIT_S
+    assert 'Traceback' not in node.output, node.output
+    print(f'{sig.name}: ready after {ready_s:.2f} s, exit after {exit_s:.2f} s')
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_signal_mid_registration_exits_zero(peer, rng, sig):
+    node = NodeProcess([sys.executable, '-c', SLOW_NODE, '--ros-args', '-p', 'warmup:=false'])
+    try:
+        wait_ready(node, peer)
+        from geometry_msgs.msg import TransformStamped
+
+        transforms = peer.collect(TransformStamped, f'{NODE}/transform', LATCHED)
+        source_pub = peer.publisher(PointCloud2, 'source/points')
+        target_pub = peer.publisher(PointCloud2, 'target/points')
+        assert peer.wait_for_subscribers(source_pub) and peer.wait_for_subscribers(target_pub)
+        source, target = small_clouds(rng, 2000)
+        # Best effort: the first clouds can go out before the node has matched the publisher.
+        for _ in range(60):
+            stamp = stamp_now(peer.node)
+            source_pub.publish(cloud_msg(source, SOURCE_FRAME, stamp))
+            target_pub.publish(cloud_msg(target, TARGET_FRAME, stamp))
+            if node.wait_for_line('registration started', 0.5):
+                break
+        assert node.wait_for_line('registration started', 1.0), node.output
+        time.sleep(0.5)
+        status, exit_s = node.stop(sig)
+    finally:
+        node.kill()
+    assert status == 0, node.output
+    assert exit_s < EXIT_LIMIT_S, f'{exit_s:.1f} s'
+    assert 'Traceback' not in node.output, node.output
+    assert not transforms  # the registration in flight published nothing after shutdown
+    print(f'{sig.name} mid-registration: exit after {exit_s:.2f} s')
+    assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'

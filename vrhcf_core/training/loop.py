@@ -1,0 +1,231 @@
+"""Training the 3DCCN descriptor (`vrhcf train`): the loop, schedule and checkpointing.
+
+Loss and schedule as SpinNet / the paper: hardest-in-batch contrastive loss on L2 distances of
+unit descriptors, batch 64, Adam lr 1e-3 halved every 5 epochs. Validation on held-out scenes
+reports feature-match recall (FMR: share of held-out pairs whose descriptor nearest-neighbour
+matches have inlier ratio > 0.05), the mean inlier ratio (IR) and top-1 patch accuracy. The best
+checkpoint by validation IR is kept; training resumes from a weights file and its metadata.
+Data comes from `vrhcf_core.training.mining`, the loss from `vrhcf_core.training.loss`.
+"""
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+import json
+import logging
+from pathlib import Path
+import sys
+import time
+from typing import Optional
+
+import numpy as np
+
+from vrhcf_core.config import RegistrationConfig
+from vrhcf_core.descriptors import resolve_device
+from vrhcf_core.training.loss import (
+    describe_grids,
+    evaluate_patch_matching,
+    hardest_contrastive_loss,
+)
+from vrhcf_core.training.mining import MinedPatches, mine_simulated
+
+__all__ = ['TrainOptions', 'train']
+
+LOGGER = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainOptions:
+    preset: str = 'fast'
+    epochs: int = 20
+    batch_size: int = 64
+    lr: float = 1e-3
+    lr_halve_every: int = 5
+    train_pairs: int = 120
+    val_pairs: int = 24
+    keypoints_per_pair: int = 256
+    seed: int = 0
+    device: str = 'auto'
+    output: Path = Path('weights.safetensors')
+    data_dir: Optional[Path] = None  # cache folder for mined patches
+    resume: Optional[Path] = None
+    scenarios: tuple[str, ...] = ('kinect-lidar', 'kinect-sfm')
+    max_steps_per_epoch: int = 0  # 0 = whole epoch (smoke tests cap it)
+    progress: bool = True
+    input_transform: Optional[str] = None  # override the preset's network.input_transform
+    workers: int = 1  # processes that simulate and mine the training pairs
+    normalization: Optional[str] = None  # override voxel_grid.normalization ('msn' | 'sphere')
+    pooling: Optional[str] = None  # override network.pooling ('lat_lon' | 'longitude')
+
+
+def _simulated_datasets(opts: TrainOptions, config: RegistrationConfig):
+    # Training and validation scenes come from disjoint seed ranges (held-out scenes).
+    train_seeds = range(1000 + opts.seed * 100_000, 1000 + opts.seed * 100_000 + opts.train_pairs)
+    val_seeds = range(900_000 + opts.seed * 1000, 900_000 + opts.seed * 1000 + opts.val_pairs)
+    cache = Path(opts.data_dir) if opts.data_dir else None
+    vg = config.voxel_grid
+    norm = '' if vg.normalization == 'msn' else f'_{vg.normalization}'
+    tag = (f'{config.name}_{vg.num_radial}x{vg.num_latitude}x{vg.num_longitude}{norm}'
+           f'_k{opts.keypoints_per_pair}_s{opts.seed}_v2')
+    common = dict(scenarios=opts.scenarios, num_keypoints=opts.keypoints_per_pair,
+                  workers=opts.workers, progress=opts.progress)
+    train = mine_simulated(train_seeds, config, seed=opts.seed, augment=True,
+                           cache=cache / f'train_{tag}_n{opts.train_pairs}.npz' if cache else None,
+                           **common)
+    val = mine_simulated(val_seeds, config, seed=opts.seed + 1, augment=False,
+                         cache=cache / f'val_{tag}_n{opts.val_pairs}.npz' if cache else None,
+                         **common)
+    return train, val
+
+
+def train(opts: TrainOptions, *, data: Optional[tuple[MinedPatches, MinedPatches]] = None) -> dict:
+    """Train the preset's 3DCCN; writes the best weights to opts.output, a CSV log and a plot."""
+    import torch
+
+    from vrhcf_core.registrar import build_network
+    from vrhcf_core.weights import load_weights, save_weights
+
+    config = RegistrationConfig.preset(opts.preset)
+    if opts.input_transform is not None:
+        config = config.with_stage(network={'input_transform': opts.input_transform})
+    if opts.pooling is not None:
+        config = config.with_stage(network={'pooling': opts.pooling})
+    if opts.normalization is not None:  # e.g. the retrained MSN-vs-sphere ablation
+        config = config.with_stage(voxel_grid={'normalization': opts.normalization})
+    if config.descriptor.kind != 'network':
+        raise ValueError(f'preset: {opts.preset!r} has no network to train')
+    device = resolve_device(opts.device)
+    torch.manual_seed(opts.seed)
+    start_time = time.perf_counter()
+    train_set, val_set = data if data is not None else _simulated_datasets(opts, config)
+    LOGGER.info('training patches %d, validation patches %d', len(train_set), len(val_set))
+
+    model = build_network(config).to(device)
+    first_epoch, best = 0, -1.0
+    if opts.resume:
+        meta = load_weights(model, opts.resume)
+        first_epoch = int(meta.get('epoch', 0))
+        best = float(meta.get('val_IR', -1.0))
+    optimizer = torch.optim.Adam(model.parameters(), lr=opts.lr)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=opts.lr_halve_every,
+                                                gamma=0.5)
+    for _ in range(first_epoch):
+        scheduler.step()
+
+    output = Path(opts.output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    log_path = output.with_suffix('.csv')
+    history = []
+    baseline = evaluate_patch_matching(
+        describe_grids(None, val_set.source, device='cpu'),
+        describe_grids(None, val_set.target, device='cpu'), val_set.positions, val_set.group)
+    rng = np.random.default_rng(opts.seed)
+    source_t = torch.from_numpy(train_set.source)
+    target_t = torch.from_numpy(train_set.target)
+    positions_t = torch.from_numpy(train_set.positions)
+    steps_per_epoch = len(_pair_batches(train_set.group, opts.batch_size, rng))
+    if opts.max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, opts.max_steps_per_epoch)
+    if steps_per_epoch < 1:
+        raise ValueError(f'training data: {len(train_set)} patches is less than one batch of '
+                         f'{opts.batch_size}')
+    from tqdm import tqdm
+
+    for epoch in range(first_epoch, opts.epochs):
+        model.train()
+        batches = _pair_batches(train_set.group, opts.batch_size, rng)[:steps_per_epoch]
+        losses = []
+        bar = tqdm(batches, desc=f'epoch {epoch + 1}/{opts.epochs}',
+                   disable=not opts.progress, file=sys.stderr, leave=False)
+        for idx in bar:
+            idx = torch.from_numpy(idx)
+            anchor = model(source_t[idx].to(device))
+            positive = model(target_t[idx].to(device))
+            loss, pos_d, neg_d = hardest_contrastive_loss(anchor, positive,
+                                                          positions_t[idx].to(device))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            losses.append(float(loss.detach()))
+            bar.set_postfix(loss=f'{np.mean(losses[-20:]):.4f}')
+        scheduler.step()
+        model.eval()
+        val = evaluate_patch_matching(describe_grids(model, val_set.source, device=device),
+                                      describe_grids(model, val_set.target, device=device),
+                                      val_set.positions, val_set.group)
+        row = {'epoch': epoch + 1, 'loss': float(np.mean(losses)),
+               'lr': optimizer.param_groups[0]['lr'], 'val_FMR': val['FMR'],
+               'val_IR': val['IR'], 'val_top1': val['top1'],
+               'elapsed_s': time.perf_counter() - start_time}
+        history.append(row)
+        print(f'epoch {row["epoch"]}: loss {row["loss"]:.4f}  val IR {val["IR"]:.3f}  '
+              f'FMR {val["FMR"]:.3f}  top1 {val["top1"]:.3f}', file=sys.stderr)
+        _append_csv(log_path, row)
+        if val['IR'] > best:
+            best = val['IR']
+            save_weights(model.cpu(), output, metadata={
+                'preset': opts.preset, 'epoch': epoch + 1, 'val_IR': val['IR'],
+                'val_FMR': val['FMR'], 'val_top1': val['top1'], 'train_patches': len(train_set),
+                'val_patches': len(val_set), 'seed': opts.seed, 'trained_by': 'vrhcf train',
+                'input_transform': config.network.input_transform,
+                'normalization': config.voxel_grid.normalization,
+                'pooling': config.network.pooling,
+            })
+            model.to(device)
+    summary = {'best_val_IR': best, 'handcrafted_val': baseline, 'history': history,
+               'wall_time_s': time.perf_counter() - start_time, 'device': device,
+               'output': str(output)}
+    output.with_suffix('.json').write_text(json.dumps(summary, indent=2) + '\n',
+                                           encoding='utf-8')
+    if history:
+        _plot_history(history, baseline, output.with_suffix('.png'))
+    return summary
+
+
+def _pair_batches(group: np.ndarray, batch_size: int, rng: np.random.Generator) -> list:
+    """Batches drawn within one pair each, in random order.
+
+    Negatives from other scenes are easy; the hard ones (another wall corner, another chair leg
+    of the same room) come from the same pair, and that is what matching at test time faces.
+    """
+    batches = []
+    for g in np.unique(group):
+        idx = rng.permutation(np.flatnonzero(group == g))
+        batches += [idx[i:i + batch_size] for i in range(0, len(idx) - batch_size + 1,
+                                                         batch_size)]
+    order = rng.permutation(len(batches))
+    return [batches[i] for i in order]
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with open(path, 'a', newline='', encoding='utf-8') as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def _plot_history(history: list, baseline: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    epochs = [r['epoch'] for r in history]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    ax1.plot(epochs, [r['loss'] for r in history], marker='o')
+    ax1.set_xlabel('epoch')
+    ax1.set_ylabel('hardest contrastive loss')
+    ax1.grid(alpha=0.3)
+    for key, label in (('val_IR', 'IR'), ('val_FMR', 'FMR'), ('val_top1', 'top-1')):
+        ax2.plot(epochs, [r[key] for r in history], marker='o', label=f'3DCCN {label}')
+    ax2.axhline(baseline['IR'], color='k', ls='--', lw=0.8, label='handcrafted IR')
+    ax2.set_xlabel('epoch')
+    ax2.set_ylabel('held-out patch matching')
+    ax2.set_ylim(0, 1)
+    ax2.grid(alpha=0.3)
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,191 @@
+"""Training data: patch pairs mined from cross-source pairs with ground-truth correspondences.
+
+The paper's density-inconsistency augmentation: source and target are each voxel-downsampled with
+an independent random voxel size ~ U(0, 0.1) m, and each patch is randomly rotated before its
+local reference frame is computed. Mined grids are cached on disk so epochs do not re-simulate.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+import logging
+from pathlib import Path
+import sys
+from typing import Optional, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from vrhcf_core.config import RegistrationConfig
+from vrhcf_core.descriptors import describe_keypoints
+from vrhcf_core.keypoints import sample_keypoints
+from vrhcf_core.preprocess import preprocess_cloud
+from vrhcf_core.transforms import apply_transform, random_rotation
+
+__all__ = ['MinedPatches', 'mine_pair', 'mine_patches', 'mine_simulated', 'simulated_pairs']
+
+LOGGER = logging.getLogger(__name__)
+POSITIVE_RADIUS_M = 0.05  # a source keypoint with a target point this close has a match
+
+
+@dataclass
+class MinedPatches:
+    source: np.ndarray  # (N, R, Lat, Lon) float32 normalized grids around source keypoints
+    target: np.ndarray  # (N, R, Lat, Lon) grids around the corresponding target points
+    positions: np.ndarray  # (N, 3) keypoint positions in the target frame (for negatives)
+    group: np.ndarray  # (N,) int pair index (held-out evaluation is per pair)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def save(self, path: Path) -> None:
+        np.savez(path, source=self.source, target=self.target, positions=self.positions,
+                 group=self.group)
+
+    @staticmethod
+    def load(path: Path) -> 'MinedPatches':
+        with np.load(path, allow_pickle=False) as data:
+            return MinedPatches(data['source'], data['target'], data['positions'],
+                                data['group'])
+
+    @staticmethod
+    def concatenate(parts: Sequence['MinedPatches']) -> 'MinedPatches':
+        return MinedPatches(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                              ('source', 'target', 'positions', 'group')))
+
+
+def mine_pair(source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray,
+              config: RegistrationConfig, *, num_keypoints: int, rng: np.random.Generator,
+              augment: bool = True, group: int = 0) -> Optional[MinedPatches]:
+    """Grids of corresponding patches of one cross-source pair (None when no overlap)."""
+    vg, pc = config.voxel_grid, config.patches
+    base_voxel = config.source_preprocess.voxel_size_m
+    if augment:  # density inconsistency: independent voxel sizes ~ U(0, 0.1) m
+        voxels = rng.uniform(0.0, 0.1, size=2)
+        voxels = np.maximum(voxels, 0.5 * base_voxel)
+    else:
+        voxels = (base_voxel, config.target_preprocess.voxel_size_m)
+    source = preprocess_cloud(source, voxel_size_m=float(voxels[0]), max_points=120_000, rng=rng)
+    target = preprocess_cloud(target, voxel_size_m=float(voxels[1]), max_points=120_000, rng=rng)
+    if len(source) < 50 or len(target) < 50:
+        return None
+    source_in_target = apply_transform(source, T_target_source)
+    tree = cKDTree(target)
+    distances, nearest = tree.query(source_in_target, distance_upper_bound=POSITIVE_RADIUS_M)
+    has_match = np.flatnonzero(np.isfinite(distances))
+    if len(has_match) < 16:
+        return None
+    chosen = has_match[sample_keypoints(source[has_match], num_keypoints, method='fps', rng=rng)]
+    source_centers = source[chosen]
+    target_centers = target[nearest[chosen]]
+    grids = []
+    for cloud, centers in ((source, source_centers), (target, target_centers)):
+        if augment:  # rotate the whole cloud: the LRF must absorb it
+            R = random_rotation(rng)
+            cloud, centers = cloud @ R.T, centers @ R.T
+        grids.append(describe_keypoints(
+            cloud, centers, radius_m=pc.radius_m, num_points=pc.num_points,
+            num_radial=vg.num_radial, num_latitude=vg.num_latitude,
+            num_longitude=vg.num_longitude, soft=vg.soft, normalization=vg.normalization,
+            rng=rng).grids)
+    return MinedPatches(grids[0], grids[1], source_in_target[chosen].astype(np.float32),
+                        np.full(len(chosen), group, dtype=np.int64))
+
+
+def simulated_pairs(seeds: Sequence[int], *, scenarios: Sequence[str]):
+    """(source, target, T_target_source) from the simulator, cycling through the scenarios."""
+    from vrhcf_core.sim import make_pair
+
+    for i, seed in enumerate(seeds):
+        scenario, difficulty = _scenario_of(i, scenarios)
+        try:
+            pair = make_pair(int(seed), scenario=scenario, difficulty=difficulty)
+        except RuntimeError as exc:  # a room with no usable view: skip it, keep the rest
+            LOGGER.warning('skipping training scene %d: %s', seed, exc)
+            continue
+        yield pair.source, pair.target, pair.T_target_source
+
+
+def _scenario_of(index: int, scenarios: Sequence[str]) -> tuple[str, str]:
+    """The i-th training pair cycles through the scenarios, then alternates easy / hard."""
+    return scenarios[index % len(scenarios)], 'hard' if (index // len(scenarios)) % 2 else 'easy'
+
+
+def _mine_simulated_one(job) -> Optional[MinedPatches]:
+    """Worker: simulate pair `index` (room `pair_seed`) and mine it with its own rng."""
+    index, pair_seed, scenarios, config, num_keypoints, seed, augment = job
+    from vrhcf_core.sim import make_pair
+
+    scenario, difficulty = _scenario_of(index, scenarios)
+    try:
+        pair = make_pair(int(pair_seed), scenario=scenario, difficulty=difficulty)
+    except RuntimeError as exc:  # a room with no usable view: skip it, keep the rest
+        LOGGER.warning('skipping training scene %d: %s', pair_seed, exc)
+        return None
+    rng = np.random.default_rng((int(seed), int(pair_seed)))
+    return mine_pair(pair.source, pair.target, pair.T_target_source, config,
+                     num_keypoints=num_keypoints, rng=rng, augment=augment, group=index)
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def mine_simulated(seeds: Sequence[int], config: RegistrationConfig, *, scenarios: Sequence[str],
+                   num_keypoints: int, seed: int, augment: bool, cache: Optional[Path] = None,
+                   workers: int = 1, progress: bool = True) -> MinedPatches:
+    """Simulate and mine one pair per room seed, in `workers` processes (cached when given).
+
+    Each pair draws from its own generator seeded by (seed, room seed), so the mined data does
+    not depend on the number of workers; `group` is the pair's index in `seeds`.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    if cache is not None and Path(cache).is_file():
+        LOGGER.info('using cached patches %s', cache)
+        return MinedPatches.load(Path(cache))
+    jobs = [(i, s, tuple(scenarios), config, num_keypoints, seed, augment)
+            for i, s in enumerate(seeds)]
+    bar = dict(total=len(jobs), desc='mining patches', disable=not progress, file=sys.stderr)
+    if workers <= 1:
+        parts = [_mine_simulated_one(job) for job in tqdm(jobs, **bar)]
+    else:
+        context = multiprocessing.get_context('spawn')  # no forked torch / OpenMP state
+        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker) as pool:
+            parts = list(tqdm(pool.map(_mine_simulated_one, jobs, chunksize=4), **bar))
+    return _collect(parts, cache)
+
+
+def mine_patches(pairs, config: RegistrationConfig, *, num_keypoints: int, seed: int,
+                 augment: bool, cache: Optional[Path] = None,
+                 progress: bool = True) -> MinedPatches:
+    """Mine every pair (cached to `cache` .npz when given)."""
+    from tqdm import tqdm
+
+    if cache is not None and Path(cache).is_file():
+        LOGGER.info('using cached patches %s', cache)
+        return MinedPatches.load(Path(cache))
+    rng = np.random.default_rng(seed)
+    parts = []
+    for group, (source, target, T) in enumerate(tqdm(pairs, desc='mining patches',
+                                                     disable=not progress, file=sys.stderr)):
+        mined = mine_pair(source, target, T, config, num_keypoints=num_keypoints, rng=rng,
+                          augment=augment, group=group)
+        parts.append(mined)
+    return _collect(parts, cache)
+
+
+def _collect(parts: Sequence[Optional[MinedPatches]], cache: Optional[Path]) -> MinedPatches:
+    """One MinedPatches from the pairs that had overlap (None: skipped), cached when asked."""
+    parts = [p for p in parts if p is not None]
+    if not parts:
+        raise ValueError('training data: no pair had overlapping patches to mine')
+    patches = MinedPatches.concatenate(parts)
+    if cache is not None:
+        Path(cache).parent.mkdir(parents=True, exist_ok=True)
+        patches.save(Path(cache))
+    return patches
