@@ -37,6 +37,7 @@ from .pointcloud2 import (
     xyz_to_pointcloud2,
 )
 from .transforms import (
+    NS_PER_S,
     StampError,
     TransformError,
     matrix_to_quaternion,
@@ -72,6 +73,7 @@ __all__ = [
     'read_layout',
     'SOURCE_KEYPOINTS_ID',
     'STALE',
+    'NS_PER_S',
     'stamp_to_nanoseconds',
     'StampError',
     'subsample_indices',

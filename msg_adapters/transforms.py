@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 DEFAULT_RIGID_TOLERANCE = 1e-4
-_NS_PER_S = 1_000_000_000
+NS_PER_S = 1_000_000_000  # the one definition; stamps are integer nanoseconds everywhere
 _MAX_SEC = 2**31 - 1  # builtin_interfaces/Time.sec is int32
 
 
@@ -42,27 +42,27 @@ def stamp_to_nanoseconds(stamp: Any) -> int:
         sec, nanosec = stamp.sec, stamp.nanosec
         if not isinstance(sec, Integral) or not isinstance(nanosec, Integral):
             raise StampError(f'stamp: sec and nanosec must be integers, got {sec!r}, {nanosec!r}')
-        if not 0 <= int(nanosec) < _NS_PER_S:
+        if not 0 <= int(nanosec) < NS_PER_S:
             raise StampError(f'stamp.nanosec = {nanosec} is outside [0, 1e9)')
-        total = int(sec) * _NS_PER_S + int(nanosec)
+        total = int(sec) * NS_PER_S + int(nanosec)
     elif hasattr(stamp, 'nanoseconds') and hasattr(stamp, 'clock_type'):
         total = int(stamp.nanoseconds)  # rclpy.time.Time
     elif isinstance(stamp, Integral):
-        total = int(stamp) * _NS_PER_S
+        total = int(stamp) * NS_PER_S
     elif isinstance(stamp, Real):
         seconds = float(stamp)
         if not math.isfinite(seconds):
             raise StampError(f'stamp: seconds must be finite, got {seconds!r}')
         whole = math.floor(seconds)
         # seconds - whole is exact in binary floating point, so no precision is lost here.
-        total = int(whole) * _NS_PER_S + round((seconds - whole) * _NS_PER_S)
+        total = int(whole) * NS_PER_S + round((seconds - whole) * NS_PER_S)
     else:
         raise StampError(
             f'stamp: expected a Time message, rclpy Time or seconds, got {type(stamp).__name__}')
     if total < 0:
         raise StampError(f'stamp: negative times are not supported, got {total} ns')
-    if total // _NS_PER_S > _MAX_SEC:
-        raise StampError(f'stamp: {total // _NS_PER_S} s does not fit in an int32 Time.sec')
+    if total // NS_PER_S > _MAX_SEC:
+        raise StampError(f'stamp: {total // NS_PER_S} s does not fit in an int32 Time.sec')
     return total
 
 
@@ -71,7 +71,7 @@ def to_time_msg(stamp: Any):
     from builtin_interfaces.msg import Time
 
     total = stamp_to_nanoseconds(stamp)
-    return Time(sec=total // _NS_PER_S, nanosec=total % _NS_PER_S)
+    return Time(sec=total // NS_PER_S, nanosec=total % NS_PER_S)
 
 
 def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:

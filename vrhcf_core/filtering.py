@@ -43,6 +43,8 @@ import math
 import numpy as np
 import torch
 
+from vrhcf_core.pose import weighted_svd_batched
+
 __all__ = ['FILTER_METHODS', 'filter_correspondences', 'hierarchical_layers']
 
 FILTER_METHODS = ('hcf', 'seeded', 'sc2', 'none')
@@ -103,31 +105,6 @@ def _pick_seeds(
     return order[:max_num]
 
 
-def _batched_weighted_svd(
-    source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor
-) -> torch.Tensor:
-    """Kabsch per batch: ``source``/``target`` (B, k, 3), ``weights`` (B, k) -> (B, 4, 4), in
-    float64 (the 3 x 3 SVD is cheap and float32 centroids lose precision)."""
-    source = source.double()
-    target = target.double()
-    w = weights.double()
-    w = w / (w.sum(dim=1, keepdim=True) + 1e-12)
-    source_mean = (w[:, :, None] * source).sum(dim=1, keepdim=True)  # (B, 1, 3)
-    target_mean = (w[:, :, None] * target).sum(dim=1, keepdim=True)
-    H = (source - source_mean).transpose(1, 2) @ ((target - target_mean) * w[:, :, None])
-    U, _, Vh = torch.linalg.svd(H)
-    V = Vh.transpose(1, 2)
-    sign = torch.sign(torch.det(V @ U.transpose(1, 2)))
-    sign[sign == 0] = 1.0
-    D = torch.diag_embed(torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], 1))
-    R = V @ D @ U.transpose(1, 2)
-    t = target_mean.transpose(1, 2) - R @ source_mean.transpose(1, 2)  # (B, 3, 1)
-    T = torch.eye(4, dtype=torch.float64, device=source.device).repeat(source.shape[0], 1, 1)
-    T[:, :3, :3] = R
-    T[:, :3, 3:] = t
-    return T
-
-
 def _residuals(T: torch.Tensor, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """``||R p + t - q||`` for transforms (B, 4, 4) and correspondences (C, 3) -> (B, C)."""
     R = T[:, :3, :3].to(source.dtype)
@@ -155,7 +132,7 @@ def _refine(
             break
         previous = count
         weights = 1.0 / (1.0 + (residual[inlier] / threshold_m) ** 2)
-        T = _batched_weighted_svd(source[inlier][None], target[inlier][None], weights[None])
+        T = weighted_svd_batched(source[inlier][None], target[inlier][None], weights[None])
     return T
 
 
@@ -186,7 +163,7 @@ def _consensus_step(
     weights = torch.gather(sc2[seeds], 1, members)
     weights[:, 0] = weights[:, 1:].max(dim=1).values if k > 0 else 1.0
     weights = weights + 1e-6  # a seed without partners still gets a (degenerate) fit
-    hypotheses = _batched_weighted_svd(source[members], target[members], weights)  # (S, 4, 4)
+    hypotheses = weighted_svd_batched(source[members], target[members], weights)  # (S, 4, 4)
     counts = (_residuals(hypotheses, source, target) < inlier_threshold_m).sum(dim=1)
     best = int(torch.argmax(counts))
     return hypotheses[best:best + 1]
@@ -306,7 +283,7 @@ def _seed_hypotheses(
     soft.diagonal(dim1=1, dim2=2).zero_()
     weights = _leading_eigenvector(soft, power_iterations)
     weights = weights / (weights.sum(dim=1, keepdim=True) + 1e-6)
-    return _batched_weighted_svd(source[members], target[members], weights)
+    return weighted_svd_batched(source[members], target[members], weights)
 
 
 def _seeded(

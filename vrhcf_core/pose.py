@@ -5,9 +5,14 @@ open3d is imported lazily so that the SVD path needs only numpy.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-__all__ = ['count_inliers', 'ransac_pose', 'refine_icp', 'weighted_svd']
+if TYPE_CHECKING:
+    import torch
+
+__all__ = ['count_inliers', 'ransac_pose', 'refine_icp', 'weighted_svd', 'weighted_svd_batched']
 
 
 def _check_pairs(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -68,6 +73,35 @@ def weighted_svd(
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = target_mean - R @ source_mean
+    return T
+
+
+def weighted_svd_batched(
+    source: torch.Tensor, target: torch.Tensor, weights: torch.Tensor
+) -> torch.Tensor:
+    """Torch twin of `weighted_svd`, batched (the filters solve many hypotheses at once).
+
+    Kabsch per batch: ``source``/``target`` (B, k, 3), ``weights`` (B, k) -> (B, 4, 4), in
+    float64 (the 3 x 3 SVD is cheap and float32 centroids lose precision)."""
+    import torch  # torch only where the filters call it; numpy users never load it
+
+    source = source.double()
+    target = target.double()
+    w = weights.double()
+    w = w / (w.sum(dim=1, keepdim=True) + 1e-12)
+    source_mean = (w[:, :, None] * source).sum(dim=1, keepdim=True)  # (B, 1, 3)
+    target_mean = (w[:, :, None] * target).sum(dim=1, keepdim=True)
+    H = (source - source_mean).transpose(1, 2) @ ((target - target_mean) * w[:, :, None])
+    U, _, Vh = torch.linalg.svd(H)
+    V = Vh.transpose(1, 2)
+    sign = torch.sign(torch.det(V @ U.transpose(1, 2)))
+    sign[sign == 0] = 1.0
+    D = torch.diag_embed(torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], 1))
+    R = V @ D @ U.transpose(1, 2)
+    t = target_mean.transpose(1, 2) - R @ source_mean.transpose(1, 2)  # (B, 3, 1)
+    T = torch.eye(4, dtype=torch.float64, device=source.device).repeat(source.shape[0], 1, 1)
+    T[:, :3, :3] = R
+    T[:, :3, 3:] = t
     return T
 
 
