@@ -26,7 +26,7 @@ $(STAMP): setup.py setup.cfg package.xml scripts/install_ament_index.sh
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(VPY) -m vrhcf_ros.demo --output demo
+	$(VPY) -m vrhcf_ros.tools.demo --output demo
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check vrhcf_core msg_adapters vrhcf_ros test launch benchmarks setup.py

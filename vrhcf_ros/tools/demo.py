@@ -1,6 +1,6 @@
 """`make demo`: calibrate a depth camera against a LiDAR by replaying a recorded bag.
 
-    python -m vrhcf_ros.demo --output demo
+    python -m vrhcf_ros.tools.demo --output demo
 
 1. Makes the demo bag with `make_bag` (kinect-lidar, deterministic; cached under
    OUTPUT/bag and remade only when its recipe changes).
@@ -36,7 +36,7 @@ from vrhcf_core.eval.bag_dataset import GroundTruth, open_bag, read_cloud
 from vrhcf_ros.bag_tools import SimBagSpec, write_sim_bag
 from vrhcf_ros.regression import Collector, RegressionReport, run_regression
 
-LOGGER = logging.getLogger('vrhcf_ros.demo')
+LOGGER = logging.getLogger('vrhcf_ros.tools.demo')
 _NS_PER_S = 1_000_000_000
 
 DEMO_SPEC = SimBagSpec(scenario='kinect-lidar', frames=40, seed=7, width=320, height=240,
@@ -295,7 +295,7 @@ def plot_demo(path: Path, *, source: np.ndarray, target: np.ndarray, T_est: np.n
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog='python -m vrhcf_ros.demo', description=__doc__,
+    parser = argparse.ArgumentParser(prog='python -m vrhcf_ros.tools.demo', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--output', default='demo', help='folder for the bag, PNG and report')
     parser.add_argument('--rate', type=float, default=DEMO_RATE,
