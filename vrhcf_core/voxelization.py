@@ -17,16 +17,20 @@ sphere contributes exactly 1 and the grid conserves mass. Their azimuth is atan2
 [0, 2 pi], the same binning as atan2 over [-pi, pi] here. The authors' paper-size grid is
 40 x 20 x 15 (longitude x latitude x radius, `SphereNet(0.3, 15, 40, 20)`, r = 0.3 m).
 
-Normalization ('msn', paper eq. 3): the radial shells are numbered from the outermost inwards
-and layer k is divided by the number of points in layers 1..k, so the outer shell is divided by
-its own mass, the next one by (outer + itself), ..., the innermost by the mass of the whole
-sphere. The released authors' code does not contain this step: its `Spherical_Voxelization`
-feeds raw (interpolated) counts to the network, and the only multi-scale option there
-(`use_MSF`, off by default) concatenates 1x, 2x and 3x radially pooled copies of the grid
-(`Multiscale_SHOT`) without dividing by anything. So the direction above is the paper's text as
-this project reads it, not something verified against code. 'sphere' divides the whole grid by
-its total mass (the ablation baseline), 'none' leaves counts as they are. Empty layers or
-spheres give zeros, never NaN.
+Normalization ('msn', paper eq. 3): the radial shells are numbered from the centre outwards and
+layer k is divided by the number of points in layers 1..k, i.e. by the mass of the ball up to and
+including shell k: the innermost shell is divided by its own mass, the outermost by the mass of
+the whole sphere. This is the reading with the property the paper states after eq. 3: a
+different point distribution in the outer layers leaves the normalized inner layers unchanged
+(shell k never sees the mass outside it; test_lrf_voxelization checks both directions). An
+earlier version of this module counted from the outside, which made every inner shell depend on
+the outer shell's mass and lost that property; it is not kept as an option (it is neither the
+paper's property nor anything in the authors' code, and 'sphere' is the paper's own ablation).
+The released authors' code does not contain this step: its `Spherical_Voxelization` feeds raw
+(interpolated) counts to the network, and the only multi-scale option there (`use_MSF`, off by
+default) concatenates 1x, 2x and 3x radially pooled copies of the grid (`Multiscale_SHOT`)
+without dividing by anything. 'sphere' divides the whole grid by its total mass (the ablation
+baseline), 'none' leaves counts as they are. Empty layers or balls give zeros, never NaN.
 
 Accumulation is one `np.bincount` over flat voxel indices per chunk of patches, with no Python
 loop over patches or points. Measured here for 4M entries: bincount ~110 ms, np.add.at ~110 ms,
@@ -186,7 +190,7 @@ def normalize_grid(grid: np.ndarray, method: str = 'msn') -> np.ndarray:
     Args:
         grid: (K, R, Lat, Lon) counts from `spherical_voxelize` (radial index 0 = center).
         method: 'msn' (multi-scale sphere normalization, paper eq. 3: shell k counted from the
-            outside is divided by the mass of the outer shells 1..k, itself included),
+            centre is divided by the mass of the ball up to shell k, itself included),
             'sphere' (divide by the whole-sphere mass) or 'none'.
 
     Returns:
@@ -204,8 +208,8 @@ def normalize_grid(grid: np.ndarray, method: str = 'msn') -> np.ndarray:
     if method == 'sphere':
         denominator = np.repeat(shell_mass.sum(axis=1, keepdims=True), grid.shape[1], axis=1)
     else:
-        # Cumulative mass from the outermost shell (index R - 1) inwards.
-        denominator = np.cumsum(shell_mass[:, ::-1], axis=1)[:, ::-1]  # (K, R)
+        # Mass of the ball from the centre (index 0) up to each shell, that shell included.
+        denominator = np.cumsum(shell_mass, axis=1)  # (K, R)
     scale = np.divide(
         1.0, denominator, out=np.zeros_like(denominator), where=denominator > 0.0
     )  # (K, R)

@@ -230,7 +230,7 @@ def test_voxelization_arguments_are_validated(kwargs, fragment):
 
 # ---- normalization ---------------------------------------------------------------------------
 
-def test_msn_divides_each_shell_by_the_mass_from_the_outer_shell_inwards(rng):
+def test_msn_divides_each_shell_by_the_mass_of_the_ball_up_to_it(rng):
     grid = rng.random((3, 4, 2, 3)).astype(np.float32)
     grid[1, 2] = 0.0  # an empty middle shell
     grid[2] = 0.0  # an empty sphere
@@ -238,10 +238,47 @@ def test_msn_divides_each_shell_by_the_mass_from_the_outer_shell_inwards(rng):
     shell = grid.sum(axis=(2, 3)).astype(np.float64)  # (K, R)
     for k in range(2):
         for i in range(4):
-            denominator = shell[k, i:].sum()  # shells i .. R-1, R-1 outermost
+            denominator = shell[k, :i + 1].sum()  # shells 0 .. i, 0 at the centre
             np.testing.assert_allclose(out[k, i], grid[k, i] / denominator, rtol=1e-5)
-    np.testing.assert_allclose(out[0, 3].sum(), 1.0, rtol=1e-5)  # outer shell by itself
+    np.testing.assert_allclose(out[0, 0].sum(), 1.0, rtol=1e-5)  # innermost shell by itself
     assert np.isfinite(out).all() and (out[2] == 0).all() and (out[1, 2] == 0).all()
+
+
+def test_msn_empty_centre_gives_zeros_not_nan():
+    grid = np.ones((1, 3, 2, 2), np.float32)
+    grid[0, 0] = 0.0  # no mass near the keypoint: the first ball is empty
+    out = normalize_grid(grid, 'msn')
+    assert (out[0, 0] == 0.0).all()
+    np.testing.assert_allclose(out[0, 1].sum(), 1.0, rtol=1e-6)  # shell 1 is the whole ball 0..1
+    np.testing.assert_allclose(out[0, 2].sum(), 0.5, rtol=1e-6)
+
+
+def test_msn_changing_only_the_outer_shell_leaves_the_inner_shells_identical(rng):
+    """The property the paper states after eq. 3 (a sparser or denser outer layer, as from a
+    different sensor, does not affect the inner layers' features)."""
+    grid = rng.random((4, 5, 3, 6)).astype(np.float32)
+    changed = grid.copy()
+    changed[:, -1] *= rng.uniform(0.1, 5.0, changed[:, -1].shape).astype(np.float32)
+    changed[0, -1] = 0.0  # the outer shell emptied altogether
+    before, after = normalize_grid(grid, 'msn'), normalize_grid(changed, 'msn')
+    np.testing.assert_array_equal(after[:, :-1], before[:, :-1])
+    assert np.abs(after[:, -1] - before[:, -1]).max() > 0.01
+    # The whole-sphere baseline does not have the property.
+    sphere_gap = np.abs(normalize_grid(changed, 'sphere')[:, :-1]
+                        - normalize_grid(grid, 'sphere')[:, :-1]).max()
+    assert sphere_gap > 1e-3
+
+
+def test_msn_changing_an_inner_shell_changes_the_outer_shells(rng):
+    grid = rng.random((4, 5, 3, 6)).astype(np.float32)
+    changed = grid.copy()
+    changed[:, 1] *= 3.0  # more points in shell 1 only
+    before, after = normalize_grid(grid, 'msn'), normalize_grid(changed, 'msn')
+    np.testing.assert_array_equal(after[:, 0], before[:, 0])  # inside the change: untouched
+    # Every voxel of the changed shell and of every shell outside it moves (relative change;
+    # the grid is strictly positive). Outside it the ball's mass grew, so values only shrink.
+    assert np.abs(after[:, 1:] / before[:, 1:] - 1.0).min() > 1e-3
+    assert (after[:, 2:] < before[:, 2:]).all()
 
 
 def test_sphere_and_none_normalization():
@@ -266,12 +303,21 @@ def test_same_patch_rotated_gives_the_same_descriptor(rng):
         assert (reference * rotated).sum(axis=1).min() > 0.999
 
 
-def test_rotated_resampled_copy_gives_near_identical_descriptors(rng):
+# Measured (the rng fixture): sphere mean 0.94, min 0.87; msn mean 0.74, min 0.61 with the LRF
+# (another scene seed: 0.95 / 0.90 and 0.74 / 0.62); without it mean 0.23-0.26. MSN
+# counted from the centre divides the innermost shells, which hold few of the 2048 resampled
+# points, by their own small mass, so their sampling noise weighs as much as the whole sphere's
+# in the flattened descriptor.
+@pytest.mark.parametrize('method, min_mean, min_single', [('sphere', 0.9, 0.8),
+                                                          ('msn', 0.65, 0.5)])
+def test_rotated_resampled_copy_gives_near_identical_descriptors(rng, method, min_mean,
+                                                                 min_single):
     """Rotation, translation, 1 mm fresh noise and a different choice of patch points."""
     cloud = _sample_rectangles(CORNER_SCENE, 30000, rng, 0.002)
     with_lrf, without_lrf = [], []
-    reference = _descriptors(cloud, CORNER_KEYPOINTS, num_points=2048)
-    reference_raw = _descriptors(cloud, CORNER_KEYPOINTS, num_points=2048, use_lrf=False)
+    reference = _descriptors(cloud, CORNER_KEYPOINTS, num_points=2048, method=method)
+    reference_raw = _descriptors(cloud, CORNER_KEYPOINTS, num_points=2048, use_lrf=False,
+                                 method=method)
     for seed in range(8):
         rotation = Rotation.random(random_state=seed).as_matrix()
         translation = rng.uniform(-2.0, 2.0, 3)
@@ -279,13 +325,13 @@ def test_rotated_resampled_copy_gives_near_identical_descriptors(rng):
         centers = CORNER_KEYPOINTS @ rotation.T + translation
         copy, centers = copy.astype(np.float32), centers.astype(np.float32)
         with_lrf.append((reference * _descriptors(copy, centers, num_points=2048,
-                                                  seed=seed + 2)).sum(axis=1))
+                                                  method=method, seed=seed + 2)).sum(axis=1))
         without_lrf.append((reference_raw * _descriptors(copy, centers, num_points=2048,
-                                                         use_lrf=False, seed=seed + 2)).sum(1))
+                                                         use_lrf=False, method=method,
+                                                         seed=seed + 2)).sum(1))
     with_lrf, without_lrf = np.array(with_lrf), np.array(without_lrf)
-    # Measured: mean 0.96, min 0.90 with the LRF; mean 0.24 without it.
-    assert with_lrf.mean() > 0.93
-    assert with_lrf.min() > 0.85
+    assert with_lrf.mean() > min_mean
+    assert with_lrf.min() > min_single
     assert without_lrf.mean() < 0.5
 
 
@@ -299,6 +345,7 @@ def test_msn_brings_a_patch_and_its_downsampled_copy_closer_than_sphere_normaliz
         sparse_desc = _descriptors(sparse, centers, num_points=512, method=method)
         similarity[method] = (dense_desc * sparse_desc).sum(axis=1)
     gain = similarity['msn'] - similarity['sphere']
-    # Measured over four scene seeds: mean gain 0.021 .. 0.027, positive for 70-75 % of patches.
-    assert gain.mean() > 0.01
+    # Measured over scene seeds 0-2 (MSN from the centre): mean gain 0.064 .. 0.076, positive for
+    # 65-68 % of patches (counted from the outside it was 0.021 .. 0.027).
+    assert gain.mean() > 0.03
     assert (gain > 0).mean() > 0.6

@@ -64,7 +64,7 @@ def _simulated_datasets(opts: TrainOptions, config: RegistrationConfig):
     val_seeds = range(900_000 + opts.seed * 1000, 900_000 + opts.seed * 1000 + opts.val_pairs)
     cache = Path(opts.data_dir) if opts.data_dir else None
     vg = config.voxel_grid
-    norm = '' if vg.normalization == 'msn' else f'_{vg.normalization}'
+    norm = '_msnc' if vg.normalization == 'msn' else f'_{vg.normalization}'  # msnc: from centre
     tag = (f'{config.name}_{vg.num_radial}x{vg.num_latitude}x{vg.num_longitude}{norm}'
            f'_k{opts.keypoints_per_pair}_s{opts.seed}_v2')
     common = dict(scenarios=opts.scenarios, num_keypoints=opts.keypoints_per_pair,
