@@ -293,16 +293,24 @@ _FAST = RegistrationConfig(
 )
 
 PRESETS: dict[str, RegistrationConfig] = {
+    # The paper's sizes and the authors' 3DMatch model where the paper is silent. Follows them:
+    # 0.025 m voxels, 5000 keypoints by FPS (the paper; the authors' code samples at random:
+    # keypoints.method='random'), r = 0.3 m with 2048 points per patch, a 40 x 20 x 15 grid,
+    # SCNN's layer list and dilations with descriptor_dim=64 (`SCNN(inchan=1, dim=64)`), SCG,
+    # 3 HCF layers keeping 80 %, SVD. Not the authors' network bit for bit: network.py lists
+    # the differences (padding axis, radial kernels derived from the grid), MSN is this
+    # project's reading of eq. 3 (voxelization.py), and no authors' weights load into it.
+    # Needs trained weights (`vrhcf train --preset paper --device cuda`, or --weights PATH).
     'paper': RegistrationConfig(
         name='paper',
         source_preprocess=PreprocessConfig(voxel_size_m=0.025),
         target_preprocess=PreprocessConfig(voxel_size_m=0.025),
-        keypoints=KeypointConfig(num_keypoints=5000, method='random'),
+        keypoints=KeypointConfig(num_keypoints=5000, method='fps'),
         patches=PatchConfig(radius_m=0.3, num_points=2048),
         voxel_grid=VoxelGridConfig(num_longitude=40, num_latitude=20, num_radial=15),
         descriptor=DescriptorConfig(kind='network', batch_size=64),
         network=NetworkConfig(channels_3d=(8, 16, 32, 64, 64, 128, 128),
-                              channels_2d=(256, 256, 128, 128, 64, 64), descriptor_dim=32),
+                              channels_2d=(256, 256, 128, 128, 64, 64), descriptor_dim=64),
         matching=MatchingConfig(method='scg'),
         filtering=FilterConfig(method='hcf', num_layers=3, keep_ratio=0.8, sigma_d_m=0.1),
         pose=PoseConfig(method='svd'),

@@ -20,13 +20,23 @@ Input is a normalized spherical voxel grid `(B, R, Lat, Lon)`: radial shells fir
 
 How `channels_2d` is split: at least two body layers are kept where there are that many, and up
 to two of the trailing layers form the linear head (`min(2, len - 2)`). For the paper preset
-`channels_2d=(256, 256, 128, 128, 64, 64)` this gives the authors' exact layer list: 3D channels
-1-8-16-32-64-64-128-128, 2D 256-256-128-128 (body) 64-64 (head) and the projection, ~2.23 M
-parameters. BatchNorm is not affine, as in the authors' code.
+(`channels_2d=(256, 256, 128, 128, 64, 64)`, `descriptor_dim=64`) this reproduces the layer list,
+kernel sizes and dilations of the authors' `SCNN(inchan=1, dim=64)`: 3D channels
+1-8-16-32-64-64-128-128 (kernel 3 everywhere, radial axis unpadded), 2D 256-256-128-128 (body,
+kernel 3) 64-64 (head, kernel 2) and the projection to 64, dilations 1, 2, 2, 4 | 4, 8, 16;
+BatchNorm not affine; ~2.24 M parameters (test_network_weights checks the layer list, not a
+total). It is not the authors' model bit for bit, and their checkpoints do not load into it:
 
-One deliberate difference from the released code: it lays the grid out as (rad, azi, ele) and
-pads the last axis (elevation) circularly, while the paper describes convolution that is circular
-along longitude; we follow the paper.
+- their grid is laid out (rad, azi, ele) and `pad_image_3d` / `pad_image` pad the last axis
+  (elevation) circularly and azimuth with zeros, while the paper describes convolution circular
+  along longitude; we follow the paper (longitude last and circular, latitude zero-padded);
+- their even (kernel-2) layers pad on one side only; here padding keeps the size symmetrically
+  where the reach is even;
+- radial kernels are derived from `num_radial` and the number of 3D layers (all 3 for the paper
+  grid, as theirs); their `SphereNet` also holds a `xyz_raising` Conv2d + BatchNorm that its
+  forward never uses (not built here);
+- the input is this project's MSN grid (voxelization.py), which their released code does not
+  compute, and the output is L2-normalized here.
 """
 from __future__ import annotations
 

@@ -7,6 +7,7 @@ import pytest
 from safetensors.torch import save_file
 import torch
 
+from vrhcf_core.config import RegistrationConfig
 from vrhcf_core.network import CylindricalConvNet
 from vrhcf_core.weights import (
     FORMAT_VERSION,
@@ -17,8 +18,10 @@ from vrhcf_core.weights import (
     shipped_weights_path,
 )
 
-PAPER = dict(grid=(15, 20, 40), channels_3d=(8, 16, 32, 64, 64, 128, 128),
-             channels_2d=(256, 256, 128, 128, 64, 64), descriptor_dim=32)
+_PAPER_CONFIG = RegistrationConfig.preset('paper')
+PAPER = dict(grid=_PAPER_CONFIG.voxel_grid.grid, channels_3d=_PAPER_CONFIG.network.channels_3d,
+             channels_2d=_PAPER_CONFIG.network.channels_2d,
+             descriptor_dim=_PAPER_CONFIG.network.descriptor_dim)
 # The `fast` preset's network (config.py): 8 x 8 x 24 grid, ~40 k parameters.
 FAST = dict(grid=(8, 8, 24), channels_3d=(8, 16, 32), channels_2d=(32, 32), descriptor_dim=32)
 # Small enough to keep the file-format tests fast; has a linear head like the paper net.
@@ -49,20 +52,24 @@ def small_file(tmp_path):
 
 # ---------------------------------------------------------------- network shapes and size
 
-def test_paper_net_matches_the_authors_size(paper_net):
-    # Authors' SCNN with dim 32: 847,376 3D + 1,385,376 2D parameters (BatchNorm not affine).
-    assert paper_net.num_parameters() == 2_232_752
-    assert 2.1e6 < paper_net.num_parameters() < 2.4e6
+# The authors' SCNN(inchan=1, dim=64) (module/SphericalCNN.py in GuiyuZhao/VRHCF), layer by
+# layer: (out, in, kernel...) of every convolution and the 2D dilations its stride bookkeeping
+# produces. The total parameter count is not compared: their SphereNet also holds unused modules.
+AUTHORS_3D = [(8, 1), (16, 8), (32, 16), (64, 32), (64, 64), (128, 64), (128, 128)]
+AUTHORS_2D = [((256, 128, 3, 3), 1), ((256, 256, 3, 3), 2), ((128, 256, 3, 3), 2),
+              ((128, 128, 3, 3), 4), ((64, 128, 2, 2), 4), ((64, 64, 2, 2), 8),
+              ((64, 64, 2, 2), 16)]
 
 
-def test_paper_net_output_is_unit_descriptors(paper_net):
-    with torch.inference_mode():
-        descriptors = paper_net(random_grids(PAPER, 2))
-        features = paper_net.features(random_grids(PAPER, 2))
-    assert descriptors.shape == (2, 32)
-    assert descriptors.dtype == torch.float32
-    torch.testing.assert_close(descriptors.norm(dim=1), torch.ones(2))
-    assert features.shape == (2, 32, 20, 40)
+def test_paper_net_follows_the_authors_layer_list(paper_net):
+    shapes_3d = [tuple(block.conv.weight.shape) for block in paper_net.blocks_3d]
+    assert shapes_3d == [(out, cin, 3, 3, 3) for out, cin in AUTHORS_3D]
+    layers_2d = [(tuple(block.conv.weight.shape), block.conv.dilation[0])
+                 for block in paper_net.blocks_2d]
+    assert layers_2d == AUTHORS_2D
+    assert [block.norm is not None for block in paper_net.blocks_2d] == [True] * 6 + [False]
+    assert all(not block.norm.affine for block in paper_net.blocks_3d)
+    assert paper_net.latitude_head is None  # max-pool over (Lat, Lon), as SphereNet
 
 
 def test_fast_net_output_is_unit_descriptors():
