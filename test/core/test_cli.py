@@ -90,3 +90,19 @@ def test_network_preset_without_weights_is_a_clear_error(pair_files, capsys, mon
                  '--preset', 'paper'])
     assert code == 2
     assert 'vrhcf train' in capsys.readouterr().err
+
+
+def test_simulate_overlap_option_writes_partial_pairs(tmp_path, capsys):
+    code = main(['simulate', '--scenario', 'kinect-sfm', '--pairs', '1', '--seed', '2',
+                 '--overlap', '0.1', '0.6', '--output', str(tmp_path)])
+    assert code == 0
+    folder = Path(capsys.readouterr().out.split()[-1])
+    meta = json.loads((folder / 'meta.json').read_text())
+    assert 0.1 <= meta['overlap'] <= 0.6 and meta['overlap_range'] == [0.1, 0.6]
+
+
+def test_simulate_rejects_a_bad_overlap_range(tmp_path, capsys):
+    code = main(['simulate', '--pairs', '1', '--overlap', '0.7', '0.2', '--output',
+                 str(tmp_path)])
+    assert code != 0
+    assert '--overlap' in capsys.readouterr().err

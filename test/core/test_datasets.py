@@ -291,3 +291,17 @@ def test_read_point_cloud_drops_non_finite_rows(tmp_path):
         read_point_cloud(tmp_path / 'missing.ply')
     with pytest.raises(DatasetError, match='dataset kind'):
         open_dataset('kitti', tmp_path)
+
+
+def test_simulated_partial_overlap_is_recorded_and_read_back(tmp_path):
+    from vrhcf_core.sim import write_pairs
+
+    folders = write_pairs(tmp_path / 'out', scenario='kinect-kinect', num_pairs=1, seed=6,
+                          overlap=(0.2, 0.7))
+    meta = json.loads((folders[0] / 'meta.json').read_text())
+    assert 0.2 <= meta['overlap'] <= 0.7
+    assert meta['overlap'] == min(meta['overlap_source'], meta['overlap_target'])
+    pair = ThreeDCSRDataset(tmp_path / 'out')[0]
+    for key in ('overlap', 'overlap_source', 'overlap_target', 'overlap_radius_m'):
+        assert pair.meta[key] == meta[key]
+    assert pair.meta['overlap_range'] == [0.2, 0.7]

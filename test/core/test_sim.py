@@ -19,6 +19,7 @@ from vrhcf_core.sim import (
     make_scene,
     rig_sequence,
 )
+from vrhcf_core.sim.overlap import measure_overlap
 from vrhcf_core.sim.scene import pose_matrix
 
 SMALL_CAMERA = DepthCamera(width=160, height=120)
@@ -326,3 +327,69 @@ def test_make_pair_rejects_bad_options():
         make_pair(0, scenario='kinect-radar')
     with pytest.raises(ValueError, match='difficulty'):
         make_pair(0, difficulty='medium')
+
+
+# ---- partial overlap -------------------------------------------------------------------------
+@pytest.mark.parametrize('scenario', ['kinect-lidar', 'kinect-sfm', 'kinect-kinect'])
+def test_partial_overlap_pairs_fall_in_the_range_and_record_both_sides(scenario):
+    pair = make_pair(31, scenario=scenario, difficulty='easy', camera=SMALL_CAMERA,
+                     overlap=(0.1, 0.6))
+    meta = pair.meta
+    assert 0.1 <= meta['overlap'] <= 0.6 and meta['overlap_range'] == [0.1, 0.6]
+    assert meta['overlap'] == min(meta['overlap_source'], meta['overlap_target'])
+    again = measure_overlap(pair.source, pair.target, pair.T_target_source)
+    assert again.source == pytest.approx(meta['overlap_source'])
+    assert again.target == pytest.approx(meta['overlap_target'])
+    # the ground truth still aligns the part that overlaps
+    distance, _ = cKDTree(pair.target).query(_transform(pair.T_target_source, pair.source))
+    near = distance[distance < 0.1]
+    assert len(near) > 0.1 * len(distance) and np.median(near) < 0.04
+
+
+def test_partial_lidar_has_a_range_limit_a_sector_and_another_mount():
+    pair = make_pair(32, scenario='kinect-lidar', camera=SMALL_CAMERA, overlap=(0.1, 0.6))
+    meta = pair.meta
+    lidar_points = _transform(np.linalg.inv(np.array(meta['T_perturb'])), pair.target)
+    ranges = np.linalg.norm(lidar_points, axis=1)
+    assert ranges.max() <= meta['lidar_max_range_m'] + 0.1
+    azimuth = np.degrees(np.arctan2(lidar_points[:, 1], lidar_points[:, 0]))
+    delta = (azimuth - meta['lidar_sector_center_deg'] + 180.0) % 360.0 - 180.0
+    assert np.abs(delta).max() <= meta['lidar_sector_deg'] / 2.0 + 1e-3
+    T_world_lidar = np.array(meta['T_world_lidar'])
+    assert T_world_lidar[2, 3] == pytest.approx(meta['lidar_height_m'])
+    assert meta['lidar']['max_range_m'] == pytest.approx(meta['lidar_max_range_m'])
+
+
+def test_partial_overlap_pairs_are_deterministic_and_leave_default_pairs_alone():
+    a = make_pair(33, scenario='kinect-sfm', camera=SMALL_CAMERA, overlap=(0.1, 0.6))
+    b = make_pair(33, scenario='kinect-sfm', camera=SMALL_CAMERA, overlap=(0.1, 0.6))
+    default = make_pair(33, scenario='kinect-sfm', camera=SMALL_CAMERA)
+    assert np.array_equal(a.source, b.source) and np.array_equal(a.target, b.target)
+    assert a.meta['overlap'] == b.meta['overlap']
+    assert a.target.shape != default.target.shape or not np.array_equal(a.target, default.target)
+    # default pairs record the same overlap keys and their old acceptance measure
+    assert default.meta['overlap_range'] is None
+    assert default.meta['overlap'] == min(default.meta['overlap_source'],
+                                          default.meta['overlap_target'])
+    assert default.meta['view_coverage'] >= 0.45  # the easy minimum that accepted it
+
+
+def test_partial_overlap_out_of_reach_and_bad_ranges():
+    with pytest.raises(RuntimeError, match='overlap in'):
+        make_pair(34, scenario='kinect-lidar', camera=SMALL_CAMERA, overlap=(0.995, 1.0),
+                  max_attempts=2)
+    for bad in ((0.6, 0.1), (-0.1, 0.5), (0.2, 1.5), (0.3,)):
+        with pytest.raises(ValueError, match='overlap'):
+            make_pair(0, overlap=bad)
+
+
+def test_measure_overlap_of_half_shifted_planes():
+    grid = np.stack(np.meshgrid(np.arange(0, 2, 0.02), np.arange(0, 1, 0.02)), -1).reshape(-1, 2)
+    source = np.c_[grid, np.zeros(len(grid))]
+    target = source[source[:, 0] < 1.0]  # the target is the left half of the source
+    result = measure_overlap(source, target, np.eye(4))
+    assert result.target == pytest.approx(1.0)
+    assert 0.45 < result.source < 0.6 and result.overlap == result.source
+    moved = np.eye(4)
+    moved[2, 3] = 0.5  # lifted out of reach
+    assert measure_overlap(source, target, moved).overlap == 0.0

@@ -9,7 +9,8 @@ frame; the readers convert each dataset's own convention into it:
   (GuiyuZhao/VRHCF, 3DCSR/eval_3DCSR_sfm.py and eval_3DCSR_lidar.py) reads T_gt.txt, inverts
   it, and uses the inverse to map kinect keypoints onto the other cloud. So T_gt.txt holds
   T_kinect_other and T_target_source = inverse(T_gt.txt). `vrhcf simulate` writes the same
-  convention (plus `kinect2.ply` targets for kinect-kinect pairs), so one reader serves both.
+  convention (plus `kinect2.ply` targets for kinect-kinect pairs), so one reader serves both;
+  the overlap a simulated pair recorded in its meta.json lands in `RegistrationPair.meta`.
 - 3DMatch / 3DLoMatch (per-scene `cloud_bin_<i>.ply` fragments, `gt.log`, optional
   `gt.info`): a gt.log record is a line "i j n" (fragment indices, fragment count) and a 4x4
   matrix that aligns fragment j to fragment i (Redwood/3DMatch format page:
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import csv
 from dataclasses import dataclass, field
+import json
 import os
 from pathlib import Path
 import re
@@ -37,6 +39,7 @@ from typing import Iterator, Sequence, Union
 import numpy as np
 
 from vrhcf_core import io as cloud_io
+from vrhcf_core.errors import VrhcfError
 
 __all__ = ['DatasetError', 'PairListDataset', 'RegistrationPair', 'ThreeDCSRDataset',
            'ThreeDMatchDataset', 'open_dataset', 'read_point_cloud']
@@ -47,11 +50,14 @@ CSR_SOURCE_FILE = 'kinect.ply'
 CSR_TARGET_FILES = {'sfm.ply': 'kinect_sfm', 'lidar.ply': 'kinect_lidar',
                     'kinect2.ply': 'kinect_kinect'}
 CSR_GT_FILE = 'T_gt.txt'
+CSR_META_FILE = 'meta.json'
+OVERLAP_KEYS = ('overlap', 'overlap_source', 'overlap_target', 'overlap_radius_m',
+                'overlap_range')
 CSR_SUBSETS = ('kinect_sfm', 'kinect_lidar', 'kinect_kinect')
 BENCHMARKS = ('3DMatch', '3DLoMatch')
 
 
-class DatasetError(ValueError):
+class DatasetError(VrhcfError):
     """A dataset file is missing, unparsable or empty; the message names the path."""
 
 
@@ -194,11 +200,25 @@ class ThreeDCSRDataset(_PairDataset):
         subset = subset or CSR_TARGET_FILES[present[0]]
         group = next((p for p in reversed(parts[:-1]) if p in ('easy', 'hard')), None)
         T_other_kinect = np.linalg.inv(_read_matrix(gt))
+        meta = {'gt_path': str(gt), 'gt_convention': 'inverse'}
+        meta.update(_simulator_overlap(folder / CSR_META_FILE))
         return RegistrationPair(name=rel.as_posix() if rel.parts else folder.name,
                                 category=f'{subset}/{group}' if group else subset,
                                 source_path=source, target_path=folder / present[0],
-                                T_target_source=T_other_kinect,
-                                meta={'gt_path': str(gt), 'gt_convention': 'inverse'})
+                                T_target_source=T_other_kinect, meta=meta)
+
+
+def _simulator_overlap(path: Path) -> dict:
+    """The overlap keys of a `vrhcf simulate` meta.json ({} when absent or without them)."""
+    if not path.is_file():
+        return {}
+    try:
+        meta = json.loads(path.read_text(encoding='utf-8'))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(f'{path}: cannot read JSON ({exc})') from exc
+    if not isinstance(meta, dict):
+        raise DatasetError(f'{path}: expected a JSON object')
+    return {key: meta[key] for key in OVERLAP_KEYS if key in meta}
 
 
 def _data_lines(path: Path) -> list[tuple[int, str]]:

@@ -6,9 +6,11 @@
     write_pairs('out', scenario='kinect-sfm', num_pairs=20, seed=1, difficulty='easy')
 
 Modules: `scene` (make_scene, Scene), `sensors` (DepthCamera, SpinningLidar,
-SfmReconstruction), `rig` (Rig, Trajectory, rig_sequence), `pairs` (make_pair, write_pairs).
-Everything is deterministic per seed.
+SfmReconstruction), `rig` (Rig, Trajectory, rig_sequence), `pairs` (make_pair, write_pairs;
+`make_pair(..., overlap=(0.1, 0.6))` draws partial-overlap pairs), `overlap` (measure_overlap:
+the recorded two-sided overlap). Everything is deterministic per seed.
 """
+from vrhcf_core.sim.overlap import Overlap, measure_overlap
 from vrhcf_core.sim.pairs import (
     DIFFICULTIES,
     SCENARIOS,
@@ -33,7 +35,8 @@ from vrhcf_core.sim.sensors import (
 )
 
 __all__ = ['DIFFICULTIES', 'SCENARIOS', 'TARGET_FILES', 'DepthCamera', 'DepthFrame',
-           'LidarScan', 'Material', 'Opening', 'Pair', 'Rig', 'RigFrame', 'Scene', 'SceneConfig',
-           'SfmCloud', 'SfmReconstruction', 'SpinningLidar', 'Trajectory',
-           'kinect_axial_noise_std_m', 'look_at', 'make_pair', 'make_scene', 'optical_rotation',
-           'pair_seed', 'rig_sequence', 'voxel_downsample', 'write_pair', 'write_pairs']
+           'LidarScan', 'Material', 'Opening', 'Overlap', 'Pair', 'Rig', 'RigFrame', 'Scene',
+           'SceneConfig', 'SfmCloud', 'SfmReconstruction', 'SpinningLidar', 'Trajectory',
+           'kinect_axial_noise_std_m', 'look_at', 'make_pair', 'make_scene', 'measure_overlap',
+           'optical_rotation', 'pair_seed', 'rig_sequence', 'voxel_downsample', 'write_pair',
+           'write_pairs']
