@@ -13,9 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 import math
 from numbers import Real
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Tuple
+from typing import Any, Iterable, Mapping, Optional
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+from vrhcf_core.config import RegistrationConfig
 
 MODES = ('continuous', 'on_demand', 'calibrate')
 PRESET_CHOICES = ('auto', 'fast', 'paper', 'handcrafted')
@@ -35,7 +37,7 @@ class ParamSpec:
     read_only: bool = False
     min_value: Optional[Real] = None
     max_value: Optional[Real] = None
-    choices: Optional[Tuple[str, ...]] = None
+    choices: Optional[tuple[str, ...]] = None
     dynamic_typing: bool = False
 
     def descriptor(self) -> ParameterDescriptor:
@@ -62,7 +64,7 @@ class ParamSpec:
         return descriptor
 
 
-GENERAL_SPECS: Tuple[ParamSpec, ...] = (
+GENERAL_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('mode', 'continuous',
               'continuous: register every pair; on_demand: register the latest pair when '
               '~/register is called; calibrate: accumulate a robust average extrinsic.',
@@ -153,7 +155,7 @@ GENERAL_SPECS: Tuple[ParamSpec, ...] = (
 )
 
 
-def preprocess_specs(side: str, base: Any) -> List[ParamSpec]:
+def preprocess_specs(side: str, base: Any) -> list[ParamSpec]:
     """Specs for `<side>.*` with defaults from the preset's PreprocessConfig ``base``."""
     sensor = 'source (e.g. the depth camera)' if side == 'source' else 'target (e.g. the LiDAR)'
     return [
@@ -178,7 +180,7 @@ def preprocess_specs(side: str, base: Any) -> List[ParamSpec]:
     ]
 
 
-def declare(node: Any, specs: Iterable[ParamSpec]) -> Dict[str, Any]:
+def declare(node: Any, specs: Iterable[ParamSpec]) -> dict[str, Any]:
     """Declare ``specs`` on ``node``; return the effective values (overrides applied)."""
     values = {}
     for spec in specs:
@@ -187,7 +189,7 @@ def declare(node: Any, specs: Iterable[ParamSpec]) -> Dict[str, Any]:
     return values
 
 
-def _crop(value: Any, name: str) -> Tuple[Optional[Tuple[float, float, float]], Optional[str]]:
+def _crop(value: Any, name: str) -> tuple[Optional[tuple[float, float, float]], Optional[str]]:
     if value is None or (hasattr(value, '__len__') and len(value) == 0):
         return None, None
     if isinstance(value, (str, bytes)) or not hasattr(value, '__len__') or len(value) != 3:
@@ -226,6 +228,23 @@ def validate(values: Mapping[str, Any]) -> Optional[str]:
     return None
 
 
+CALIBRATOR_FIELDS = ('min_samples', 'max_samples', 'outlier_mad_scale', 'rotation_floor_deg',
+                     'translation_floor_m', 'rotation_tolerance_deg', 'translation_tolerance_m')
+
+
+def calibrator_kwargs(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Keyword arguments of ExtrinsicCalibrator from the ``calibration.*`` parameters."""
+    return {name: values[f'calibration.{name}'] for name in CALIBRATOR_FIELDS}
+
+
+def base_config(preset: str) -> tuple[str, Any]:
+    """(resolved preset name, its RegistrationConfig); 'auto' picks the shipped default."""
+    from vrhcf_core.registrar import default_preset  # imports torch: only when the node starts
+
+    name = default_preset() if preset == 'auto' else preset
+    return name, RegistrationConfig.preset(name)
+
+
 def preprocess_config(values: Mapping[str, Any], side: str, base: Any) -> Any:
     """``base`` (a PreprocessConfig) with the ``<side>.*`` parameter values applied."""
     crop_min, _ = _crop(values[f'{side}.crop_min'], f'{side}.crop_min')
@@ -242,3 +261,15 @@ def registration_config(values: Mapping[str, Any], base: Any) -> Any:
     return replace(base, seed=int(values['seed']),
                    source_preprocess=preprocess_config(values, 'source', base.source_preprocess),
                    target_preprocess=preprocess_config(values, 'target', base.target_preprocess))
+
+
+def describe(values: Mapping[str, Any], config: Any) -> list[str]:
+    """Log lines of the effective parameters and per-sensor preprocessing at start."""
+    lines = ['parameters: ' + ', '.join(f'{spec.name}={values[spec.name]!r}'
+                                        for spec in GENERAL_SPECS)]
+    for side in SIDES:
+        pre = getattr(config, f'{side}_preprocess')
+        lines.append(f'{side} preprocessing: voxel_size_m={pre.voxel_size_m}, '
+                     f'range_m=[{pre.min_range_m}, {pre.max_range_m}], crop=[{pre.crop_min}, '
+                     f'{pre.crop_max}], max_points={pre.max_points}')
+    return lines

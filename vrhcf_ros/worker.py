@@ -3,7 +3,8 @@
 Registration takes far longer than the gap between sensor frames, so queueing pairs would only
 add latency: the worker holds at most one pending item, and a newer item replaces it (the
 replaced one is counted as a stale drop). The handler runs in the worker thread; exceptions it
-raises are handed to ``on_error`` and never stop the thread.
+raises are handed to ``on_error`` and never stop the thread. `Replies` lets a service thread wait
+for the answer of the item it submitted, without ever blocking shutdown.
 """
 from __future__ import annotations
 
@@ -148,3 +149,56 @@ class LatestWinsWorker(Generic[T]):
             self._on_error(error)
         except Exception:  # the error reporter itself must not kill the thread
             _LOG.exception('worker error callback failed')
+
+
+class Reply:
+    """One-shot answer slot: the worker sets (success, message), a service thread waits."""
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.success = False
+        self.message = ''
+
+    def set(self, success: bool, message: str) -> None:
+        """The first answer wins; later ones are ignored."""
+        if not self.done.is_set():
+            self.success, self.message = success, message
+            self.done.set()
+
+
+class Replies:
+    """The replies service threads are waiting on, so shutdown can answer them all at once."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._open: list[Reply] = []
+        self._cancelled: Optional[str] = None
+
+    def open(self) -> Reply:
+        reply = Reply()
+        with self._lock:
+            self._open.append(reply)
+            if self._cancelled is not None:
+                reply.set(False, self._cancelled)
+        return reply
+
+    def close(self, reply: Reply) -> None:
+        with self._lock:
+            self._open.remove(reply)
+
+    def wait(self, reply: Reply, timeout_s: float) -> tuple[bool, str]:
+        """(success, message) once answered, or a timeout message after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        # Wake up now and then so a parked service thread never outlives shutdown.
+        while not reply.done.wait(0.1):
+            if time.monotonic() > deadline:
+                reply.set(False, f'registration took longer than register_timeout_s '
+                          f'({timeout_s} s)')
+        return reply.success, reply.message
+
+    def cancel_all(self, message: str) -> None:
+        """Answer every open reply (and any opened later) with failure ``message``."""
+        with self._lock:
+            self._cancelled = message
+            for reply in self._open:
+                reply.set(False, message)

@@ -56,7 +56,7 @@ def test_on_demand_registers_latest_pair_only_when_asked(rng):
         assert transforms[0].header.stamp == stamps[-1]
         assert registrar.calls == 1
 
-        registrar.converged = False
+        registrar.pose_failed = True
         response = peer.call(Trigger, f'{NODE}/register')
         assert not response.success and 'quality gate' in response.message
 

@@ -37,6 +37,7 @@ from vrhcf_ros.register_node import check_quality
 
 pytestmark = pytest.mark.ros
 
+
 def test_check_quality_reasons():
     registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
     result = registrar.register(np.zeros((100, 3), np.float32), None)
@@ -120,7 +121,7 @@ def test_quality_gate_keeps_last_good_transform(rng):
         registrar.T = np.eye(4)
         publish_pair(peer, source_pub, target_pub, source, target)
         assert peer.wait_for(lambda: registrar.calls >= 2, 10.0)
-        registrar.fitness, registrar.converged = 0.9, False
+        registrar.fitness, registrar.pose_failed = 0.9, True
         publish_pair(peer, source_pub, target_pub, source, target)
 
         def rejected_twice():

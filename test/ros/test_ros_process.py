@@ -40,6 +40,9 @@ class Slow:
         self.inner = Registrar(config, device=device, weights=weights)
         self.device = self.inner.device
 
+    def set_acceptance(self, acceptance):
+        self.inner.set_acceptance(acceptance)
+
     def register(self, source, target):
         print('registration started', flush=True)
         result = self.inner.register(source, target)

@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import PointCloud2
 
 from msg_adapters import xyz_to_pointcloud2
+from vrhcf_core.config import AcceptanceConfig
 
 BEST_EFFORT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
                          reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -138,7 +139,7 @@ def setup_io(peer, under_test, qos=BEST_EFFORT):
     # the first best-effort clouds may be dropped.
     subscriptions = under_test.node._subscriptions_by_side.values()
     assert peer.wait_for(lambda: all(s.get_publisher_count() >= 1 for s in subscriptions), 15.0)
-    transform_subscribers = under_test.node._transform_pub
+    transform_subscribers = under_test.node.outputs.transform_pub
     assert peer.wait_for(lambda: transform_subscribers.get_subscription_count() >= 1, 15.0)
     return source_pub, target_pub, transforms
 
@@ -174,24 +175,43 @@ def offset_stamp(base_ns: int, offset_s: float):
 
 
 class GroundTruthRegistrar:
-    """Test double: returns a fixed transform with fixed quality, optionally slowly."""
+    """Test double of vrhcf_core.Registrar: a fixed transform with fixed quality, optionally
+    slowly, JUDGED LIKE THE LIBRARY: `vrhcf_core.scoring.judge` with the acceptance in force
+    (the config's, then whatever `set_acceptance` installs), so a node parameter that changes
+    the acceptance changes what this double accepts.
 
-    def __init__(self, T: np.ndarray, *, delay_s: float = 0.0, converged: bool = True,
-                 fitness: float = 0.9, num_inliers: int = 80, num_correspondences: int = 100,
-                 noise: Optional[Callable[[], np.ndarray]] = None) -> None:
+    ``pose_failed`` makes it fail before any judgement (reason 'pose_failed'), like a
+    registration that found no pose at all.
+    """
+
+    def __init__(self, T: np.ndarray, *, delay_s: float = 0.0, pose_failed: bool = False,
+                 fitness: float = 0.9, confidence: float = 0.9, num_inliers: int = 80,
+                 num_correspondences: int = 100,
+                 noise: Optional[Callable[[], np.ndarray]] = None,
+                 acceptance: Optional[AcceptanceConfig] = None) -> None:
         self.T = np.asarray(T, dtype=np.float64)
         self.delay_s = delay_s
-        self.converged = converged
+        self.pose_failed = pose_failed
         self.fitness = fitness
+        self.confidence = confidence
         self.num_inliers = num_inliers
         self.num_correspondences = num_correspondences
         self.noise = noise
+        self.acceptance = acceptance or AcceptanceConfig()
+        self.acceptance_history: List[AcceptanceConfig] = []
         self.device = 'cpu'
         self.calls = 0
         self.started = threading.Event()
 
+    def set_acceptance(self, acceptance: AcceptanceConfig) -> None:
+        if not isinstance(acceptance, AcceptanceConfig):
+            raise TypeError(f'acceptance: expected AcceptanceConfig, got {acceptance!r}')
+        self.acceptance = acceptance
+        self.acceptance_history.append(acceptance)
+
     def register(self, source: np.ndarray, target: np.ndarray):
         from vrhcf_core.registrar import RegistrationResult
+        from vrhcf_core.scoring import judge
 
         self.calls += 1
         self.started.set()
@@ -203,20 +223,29 @@ class GroundTruthRegistrar:
         target_kp = (source_kp @ self.T[:3, :3].T + self.T[:3, 3]).astype(np.float32)
         mask = np.zeros(count, dtype=bool)
         mask[:self.num_inliers] = True
+        if self.pose_failed:
+            reason, message = 'pose_failed', 'test double found no pose'
+        else:
+            verdict = judge(num_inliers=self.num_inliers, num_correspondences=count,
+                            confidence=self.confidence, acceptance=self.acceptance)
+            reason, message = verdict.reason, verdict.message
         return RegistrationResult(
-            transformation=T, converged=self.converged, fitness=self.fitness, inlier_rmse=0.01,
+            transformation=T, converged=reason == '', fitness=self.fitness, inlier_rmse=0.01,
             num_inliers=self.num_inliers, num_correspondences=count,
             correspondences=np.stack([np.arange(count), np.arange(count)], axis=1),
             inlier_mask=mask, source_keypoints=source_kp, target_keypoints=target_kp,
             scores=np.ones(count, np.float32), timings={'total': self.delay_s},
-            message='' if self.converged else 'test double says no')
+            message=message, confidence=self.confidence, reason=reason,
+            transformation_before_refine=T)
 
 
 def factory_for(registrar: Any, captured: Optional[Dict[str, Any]] = None):
-    """A registrar_factory returning ``registrar`` and recording the config it was given."""
+    """A registrar_factory returning ``registrar`` (given the config's acceptance, as the real
+    Registrar is) and recording the config it was given."""
     def factory(config, *, device, weights):
         if captured is not None:
             captured.update(config=config, device=device, weights=weights)
+        registrar.acceptance = config.acceptance
         return registrar
     return factory
 

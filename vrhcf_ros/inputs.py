@@ -1,0 +1,168 @@
+"""Input side of the register node: validation of one PointCloud2 and per-stream bookkeeping.
+
+`validate_cloud` turns a message into a `Cloud` or raises `InputRejected` with a reason key (the
+key diagnostics count under ``rejected.<side>.<reason>``). `StreamMonitor` keeps what the
+per-stream frequency and timestamp checks of /diagnostics need (vrhcf_ros.status builds them):
+arrival times, the delay of each header stamp behind the node clock, sequence-number gaps.
+No rclpy here: the node passes clock readings in, so both are tested without ROS.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+import math
+from typing import Any, Mapping, Optional
+
+import numpy as np
+
+from msg_adapters import NS_PER_S, PointCloud2Error, pointcloud2_to_xyz, stamp_to_nanoseconds
+
+REJECT_REASONS = ('empty_frame_id', 'zero_stamp', 'future_stamp', 'too_large', 'malformed',
+                  'too_few_points')
+
+
+class InputRejected(ValueError):
+    """A cloud the node cannot use; ``reason`` is one of REJECT_REASONS."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(detail)
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """A validated input cloud."""
+
+    xyz: np.ndarray  # (N, 3) float32, finite
+    frame_id: str
+    stamp: Any  # builtin_interfaces/Time of the header
+    stamp_ns: int
+    received_s: float  # time.monotonic() at arrival
+
+
+@dataclass(frozen=True)
+class InputLimits:
+    """What a usable cloud must satisfy (the node's min/max_input_points, max_future_stamp_s)."""
+
+    min_points: int
+    max_points: int
+    max_future_stamp_s: float
+
+    @staticmethod
+    def from_values(values: Mapping[str, Any]) -> 'InputLimits':
+        return InputLimits(min_points=int(values['min_input_points']),
+                           max_points=int(values['max_input_points']),
+                           max_future_stamp_s=float(values['max_future_stamp_s']))
+
+
+def validate_cloud(msg: Any, limits: InputLimits, *, now_ns: int, received_s: float) -> Cloud:
+    """The usable cloud in ``msg``; raises InputRejected naming what is wrong.
+
+    ``now_ns`` is the node clock; 0 (use_sim_time before /clock arrives) skips the future check.
+    The size claimed by the header is checked before any decoding.
+    """
+    frame_id = msg.header.frame_id
+    if not frame_id:
+        raise InputRejected('empty_frame_id', 'header.frame_id is empty')
+    stamp_ns = stamp_to_nanoseconds(msg.header.stamp)
+    if stamp_ns <= 0:
+        raise InputRejected('zero_stamp', 'header.stamp is zero')
+    limit_ns = now_ns + int(limits.max_future_stamp_s * NS_PER_S)
+    if now_ns > 0 and stamp_ns > limit_ns:
+        raise InputRejected('future_stamp', f'header.stamp is {(stamp_ns - now_ns) / 1e9:.1f} s '
+                            f'ahead of the node clock (max_future_stamp_s '
+                            f'{limits.max_future_stamp_s})')
+    count = int(msg.width) * int(msg.height)
+    if count > limits.max_points:
+        raise InputRejected('too_large', f'{msg.width} x {msg.height} = {count} points > '
+                            f'max_input_points {limits.max_points}')
+    try:
+        xyz = pointcloud2_to_xyz(msg)  # (N, 3) float32, finite
+    except PointCloud2Error as error:
+        raise InputRejected('malformed', str(error)) from None
+    if len(xyz) < limits.min_points:
+        raise InputRejected('too_few_points', f'{len(xyz)} finite points < min_input_points '
+                            f'{limits.min_points}')
+    return Cloud(xyz=xyz, frame_id=frame_id, stamp=msg.header.stamp, stamp_ns=stamp_ns,
+                 received_s=received_s)
+
+
+@dataclass(frozen=True)
+class StreamSnapshot:
+    """One input stream as /diagnostics sees it at ``now_s`` (monotonic seconds)."""
+
+    topic: str
+    received: int  # messages since start (valid or not)
+    lost_in_transport: int  # gaps in the publisher's sequence numbers
+    rate_hz: float  # over the sliding window
+    window_s: float
+    events_in_window: int
+    age_s: Optional[float]  # since the last message arrived; None before the first
+    last_delay_s: Optional[float]  # node clock at arrival - header stamp of the last message
+    max_delay_s: Optional[float]  # largest such delay in the window
+
+
+class StreamMonitor:
+    """Arrivals of one stream: rate over a sliding window, stamp delays, sequence gaps.
+
+    Not thread safe: the node updates and reads it under its statistics lock.
+    """
+
+    def __init__(self, topic: str, *, window_s: float = 5.0) -> None:
+        if not window_s > 0.0:
+            raise ValueError(f'window_s must be > 0, got {window_s}')
+        self.topic = topic
+        self.window_s = float(window_s)
+        self.received = 0
+        self.lost_in_transport = 0
+        self._arrivals: deque[tuple[float, Optional[float]]] = deque()  # (arrival, delay)
+        self._last_arrival_s: Optional[float] = None
+        self._last_delay_s: Optional[float] = None
+        self._last_sequence: Optional[int] = None
+
+    def tick(self, now_s: float, *, delay_s: Optional[float] = None,
+             sequence: Optional[int] = None) -> None:
+        """Record one message arriving at ``now_s``; ``delay_s`` = clock - stamp when known."""
+        self.received += 1
+        # Gaps in the writer's sequence numbers are clouds lost in transport (best effort, full
+        # queues). Exact with one publisher per topic; a restarted or second publisher only
+        # resets the baseline.
+        if sequence is not None:
+            if self._last_sequence is not None and sequence > self._last_sequence + 1:
+                self.lost_in_transport += sequence - self._last_sequence - 1
+            self._last_sequence = sequence
+        self._arrivals.append((now_s, delay_s))
+        self._last_arrival_s = now_s
+        if delay_s is not None:
+            self._last_delay_s = delay_s
+        self._trim(now_s)
+
+    def rate_hz(self, now_s: float) -> float:
+        self._trim(now_s)
+        if len(self._arrivals) < 2:
+            return 0.0
+        first, last = self._arrivals[0][0], self._arrivals[-1][0]
+        span = max(now_s - first, last - first)
+        return (len(self._arrivals) - 1) / span if span > 0 else 0.0
+
+    def snapshot(self, now_s: float) -> StreamSnapshot:
+        rate = self.rate_hz(now_s)  # trims the window
+        delays = [d for _, d in self._arrivals if d is not None]
+        return StreamSnapshot(
+            topic=self.topic, received=self.received, lost_in_transport=self.lost_in_transport,
+            rate_hz=rate, window_s=self.window_s, events_in_window=len(self._arrivals),
+            age_s=None if self._last_arrival_s is None else now_s - self._last_arrival_s,
+            last_delay_s=self._last_delay_s, max_delay_s=max(delays) if delays else None)
+
+    def _trim(self, now_s: float) -> None:
+        while self._arrivals and self._arrivals[0][0] < now_s - self.window_s:
+            self._arrivals.popleft()
+
+
+def stamp_delay_s(now_ns: int, stamp_ns: int) -> Optional[float]:
+    """Node clock minus header stamp in seconds; None while the clock reads 0 (sim time)."""
+    if now_ns <= 0 or stamp_ns <= 0:
+        return None
+    delay = (now_ns - stamp_ns) / NS_PER_S
+    return delay if math.isfinite(delay) else None

@@ -1,0 +1,233 @@
+"""The register node's /diagnostics, built from plain snapshots (no rclpy; unit-tested alone).
+
+diagnostic_updater's conventions: one DiagnosticStatus per task, named ``<node>: <task>``, all
+with the same hardware_id (the sensor pair), published together at the update period; OK /
+WARN / ERROR with a one-line message, key values for the details. The tasks:
+
+- ``registration``: pairs, gate outcomes, latency, calibration progress, "no transform accepted
+  for N s";
+- one ``<topic> topic status`` per input stream, like diagnostic_updater's TopicDiagnostic:
+  a frequency check (rate over a sliding window against ``min_rate_hz``) and a timestamp check
+  (header stamp delay behind the node clock against ``max_delay_s``), plus staleness: WARN when
+  nothing arrived for ``timeout_s``, ERROR after ``error_timeout_s`` or when nothing ever came.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field, replace
+import math
+from typing import Any, Optional
+
+from msg_adapters import ERROR, OK, WARN
+from vrhcf_core.calibration import CalibrationEstimate
+from vrhcf_ros.inputs import StreamSnapshot
+
+
+@dataclass(frozen=True)
+class StatusFields:
+    """The fields of one diagnostic_msgs/DiagnosticStatus."""
+
+    name: str
+    level: int
+    message: str
+    values: dict[str, Any]
+    hardware_id: str
+
+
+@dataclass(frozen=True)
+class StreamLimits:
+    """When an input stream is late or stopped (seconds; min_rate_hz 0 = rate not checked)."""
+
+    timeout_s: float = 1.0
+    error_timeout_s: float = 5.0
+    min_rate_hz: float = 0.0
+    max_delay_s: float = 5.0
+
+
+@dataclass
+class RegistrationStats:
+    """What the registration task reports. The node keeps one, updates it under its statistics
+    lock and hands `registration_status` a copy (`snapshot`)."""
+
+    mode: str = ''
+    preset: str = ''
+    device: str = ''
+    source_topic: str = ''
+    target_topic: str = ''
+    sync_slop_s: float = math.nan
+    source_received: int = 0
+    target_received: int = 0
+    source_rate_hz: float = 0.0
+    target_rate_hz: float = 0.0
+    source_lost_in_transport: int = 0
+    target_lost_in_transport: int = 0
+    pairs: int = 0
+    registered: int = 0
+    accepted: int = 0
+    dropped_stale: int = 0
+    unpaired_dropped: int = 0
+    time_jumps: int = 0
+    errors: int = 0
+    busy: bool = False
+    rejected: Counter = field(default_factory=Counter)  # '<side>.<reason>' -> count
+    quality_rejects: Counter = field(default_factory=Counter)  # reason -> count
+    incompatible_qos: Counter = field(default_factory=Counter)  # side -> count
+    consecutive_rejects: int = 0
+    last_reject_text: str = ''
+    last_error: str = ''
+    last_latency_s: float = math.nan
+    last_registration_s: float = math.nan
+    last_fitness: float = math.nan
+    last_inliers: int = 0
+    last_correspondences: int = 0
+    last_inlier_ratio: float = math.nan
+    last_accepted_s: float = math.nan  # monotonic; nan before the first accepted transform
+    since_accepted_s: float = math.nan
+    calibration: Optional[CalibrationEstimate] = None
+
+    def record(self, outcome: Any) -> None:
+        """Count one registration (an estimator Outcome)."""
+        result = outcome.result
+        self.registered += 1
+        self.last_registration_s = outcome.duration_s
+        self.last_fitness = float(result.fitness)
+        self.last_inliers = int(result.num_inliers)
+        self.last_correspondences = int(result.num_correspondences)
+        self.last_inlier_ratio = (self.last_inliers / self.last_correspondences
+                                  if self.last_correspondences else 0.0)
+        if not outcome.accepted:
+            self.quality_rejects[outcome.reason] += 1
+            self.consecutive_rejects += 1
+            self.last_reject_text = outcome.text
+
+    def record_published(self, latency_s: float, now_s: float) -> None:
+        """The accepted result went out at ``now_s`` (monotonic)."""
+        self.accepted += 1
+        self.consecutive_rejects = 0
+        self.last_latency_s = latency_s
+        self.last_accepted_s = now_s
+
+    def snapshot(self, now_s: float, **fields: Any) -> 'RegistrationStats':
+        """A copy with its own counters, ``since_accepted_s`` at ``now_s`` and ``fields`` set."""
+        return replace(self, rejected=Counter(self.rejected),
+                       quality_rejects=Counter(self.quality_rejects),
+                       incompatible_qos=Counter(self.incompatible_qos),
+                       since_accepted_s=now_s - self.last_accepted_s, **fields)
+
+
+def registration_status(name: str, snapshot: RegistrationStats, *,
+                        hardware_id: str) -> StatusFields:
+    """Level, message and key values of the registration task."""
+    s = snapshot
+    values: dict[str, Any] = {
+        'mode': s.mode, 'preset': s.preset, 'device': s.device,
+        'source_rate_hz': s.source_rate_hz, 'target_rate_hz': s.target_rate_hz,
+        'source_received': s.source_received, 'target_received': s.target_received,
+        'source_lost_in_transport': s.source_lost_in_transport,
+        'target_lost_in_transport': s.target_lost_in_transport,
+        'pairs': s.pairs, 'pairs_registered': s.registered, 'pairs_accepted': s.accepted,
+        'pairs_dropped_stale': s.dropped_stale, 'unpaired_dropped': s.unpaired_dropped,
+        'time_jumps': s.time_jumps, 'registration_errors': s.errors,
+        'rejected_total': sum(s.rejected.values()),
+        'quality_rejected_total': sum(s.quality_rejects.values()),
+        'last_latency_s': s.last_latency_s, 'last_registration_s': s.last_registration_s,
+        'last_fitness': s.last_fitness, 'last_inliers': s.last_inliers,
+        'last_correspondences': s.last_correspondences,
+        'last_inlier_ratio': s.last_inlier_ratio, 'busy': s.busy,
+    }
+    for prefix, counts in (('rejected', s.rejected), ('quality_rejected', s.quality_rejects),
+                           ('incompatible_qos', s.incompatible_qos)):
+        for key in sorted(counts):
+            values[f'{prefix}.{key}'] = counts[key]
+    values['last_error'] = s.last_error
+    estimate = s.calibration
+    if s.mode == 'calibrate' or estimate is not None:
+        values.update(calibration_values(estimate))
+
+    level, parts = OK, []
+    if s.incompatible_qos:
+        level = ERROR
+        topics = {'source': s.source_topic, 'target': s.target_topic}
+        parts.append('incompatible QoS on ' + ', '.join(
+            topics.get(side, side) for side in sorted(s.incompatible_qos)))
+    if s.last_error and s.consecutive_rejects == 0 and s.accepted == 0:
+        level = ERROR
+        parts.append(f'registration failing: {s.last_error}')
+    if s.source_received + s.target_received == 0:
+        level = max(level, WARN)
+        parts.append(f'waiting for clouds on {s.source_topic} and {s.target_topic}')
+    elif s.pairs == 0:
+        level = max(level, WARN)
+        parts.append(f'no pair within sync_slop {s.sync_slop_s} s yet')
+    if s.consecutive_rejects:
+        # Many rejects in a row with nothing ever published means the setup is wrong.
+        level = max(level, ERROR if not s.accepted and s.consecutive_rejects >= 10 else WARN)
+        keep = 'keeping the last good transform' if s.accepted else 'no transform published'
+        parts.append(f'last {s.consecutive_rejects} result(s) rejected ({s.last_reject_text}); '
+                     f'{keep}')
+    elif s.accepted:
+        parts.append(f'last transform accepted {s.since_accepted_s:.1f} s ago (fitness '
+                     f'{s.last_fitness:.3f}, {s.last_inliers} inliers, '
+                     f'{s.last_registration_s:.2f} s)')
+    elif s.mode == 'on_demand' and s.pairs:
+        parts.append('on_demand: call ~/register to register the latest pair')
+    if estimate is not None:
+        parts.append('calibration converged' if estimate.converged
+                     else f'calibrating ({estimate.num_inliers} samples)')
+    return StatusFields(name, level, '; '.join(parts) or 'ok', values, hardware_id)
+
+
+def calibration_values(estimate: Optional[CalibrationEstimate]) -> dict[str, Any]:
+    """The calibration_* key values (only the sample count before the first sample)."""
+    if estimate is None:
+        return {'calibration_samples': 0}
+    return {
+        'calibration_samples': estimate.num_samples,
+        'calibration_inliers': estimate.num_inliers,
+        'calibration_rotation_spread_deg': estimate.rotation_spread_deg,
+        'calibration_translation_spread_m': estimate.translation_spread_m,
+        'calibration_rotation_stderr_deg': estimate.rotation_stderr_deg,
+        'calibration_translation_stderr_m': estimate.translation_stderr_m,
+        'calibration_last_change_rotation_deg': estimate.change_rotation_deg,
+        'calibration_last_change_translation_m': estimate.change_translation_m,
+        'calibration_converged': estimate.converged,
+    }
+
+
+def stream_status(name: str, snapshot: StreamSnapshot, limits: StreamLimits, *,
+                  uptime_s: float, hardware_id: str) -> StatusFields:
+    """diagnostic_updater-style frequency + timestamp + staleness check of one input stream."""
+    s = snapshot
+    values: dict[str, Any] = {
+        'Events in window': s.events_in_window,
+        'Events since startup': s.received,
+        'Duration of window (s)': s.window_s,
+        'Actual frequency (Hz)': s.rate_hz,
+        'Minimum acceptable frequency (Hz)': limits.min_rate_hz,
+        'Seconds since last message': math.nan if s.age_s is None else s.age_s,
+        'Latest timestamp delay': math.nan if s.last_delay_s is None else s.last_delay_s,
+        'Largest timestamp delay in window': (math.nan if s.max_delay_s is None
+                                              else s.max_delay_s),
+        'Latest acceptable timestamp delay': limits.max_delay_s,
+        'Lost in transport': s.lost_in_transport,
+    }
+    level, parts = OK, []
+    if s.age_s is None:
+        # Nothing yet: a warning while the node starts, an error once it should have come.
+        level = ERROR if uptime_s > limits.error_timeout_s else WARN
+        parts.append('No events recorded.')
+    elif s.age_s > limits.error_timeout_s:
+        level = ERROR
+        parts.append(f'No data for {s.age_s:.1f} s (stream stopped).')
+    elif s.age_s > limits.timeout_s:
+        level = WARN
+        parts.append(f'No data for {s.age_s:.1f} s.')
+    if s.age_s is not None and limits.min_rate_hz > 0.0 and s.rate_hz < limits.min_rate_hz:
+        level = max(level, WARN)
+        parts.append('Frequency too low.')
+    if s.last_delay_s is not None and s.last_delay_s > limits.max_delay_s:
+        level = max(level, WARN)
+        parts.append(f'Timestamps too late ({s.last_delay_s:.2f} s behind the clock).')
+    if not parts:
+        parts.append('Desired frequency met' if limits.min_rate_hz > 0.0 else 'Receiving data')
+    return StatusFields(name, level, ' '.join(parts), values, hardware_id)
