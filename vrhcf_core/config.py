@@ -139,11 +139,13 @@ class NetworkConfig:
 
 @dataclass(frozen=True)
 class DescriptorConfig:
-    kind: str = 'network'  # 'network' (3DCCN) | 'handcrafted' (normalized voxel grid)
+    # 'network' (3DCCN) | 'handcrafted' (normalized voxel grid) | 'fpfh' (Open3D FPFH at the
+    # keypoints, radius patches.radius_m: the point-based 'without SV' ablation)
+    kind: str = 'network'
     batch_size: int = 256
 
     def __post_init__(self) -> None:
-        _choice(self.kind, 'descriptor.kind', ('network', 'handcrafted'))
+        _choice(self.kind, 'descriptor.kind', ('network', 'handcrafted', 'fpfh'))
         _check(self.batch_size >= 1, 'batch_size', f'must be >= 1, got {self.batch_size}')
 
 
@@ -161,13 +163,15 @@ class MatchingConfig:
 
 @dataclass(frozen=True)
 class FilterConfig:
-    method: str = 'hcf'  # 'hcf' (paper) | 'seeded' (authors' code) | 'sc2' | 'none'
+    # 'hcf' (paper's hierarchy + consensus extension) | 'hcf_layers' (the paper's G^L -> SVD)
+    # | 'seeded' (authors' code) | 'sc2' | 'none' (filtering.py)
+    method: str = 'hcf'
     num_layers: int = 3
     keep_ratio: float = 0.8
     sigma_d_m: float = 0.1
 
     def __post_init__(self) -> None:
-        _choice(self.method, 'filtering.method', ('hcf', 'seeded', 'sc2', 'none'))
+        _choice(self.method, 'filtering.method', ('hcf', 'hcf_layers', 'seeded', 'sc2', 'none'))
         _check(self.num_layers >= 1, 'num_layers', f'must be >= 1, got {self.num_layers}')
         _check(0.0 < self.keep_ratio <= 1.0, 'keep_ratio',
                f'must be in (0, 1], got {self.keep_ratio}')

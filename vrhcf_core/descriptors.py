@@ -3,7 +3,9 @@
 `describe_keypoints` runs the geometric stages (numpy) and returns the normalized spherical grids;
 `DescriptorExtractor` turns grids into L2-normalized descriptors, either with the 3DCCN network
 (batched, `torch.inference_mode`, on the configured device) or with the grid itself flattened
-(the `handcrafted` preset: no network, no weights).
+(the `handcrafted` preset: no network, no weights). `describe_fpfh` is the point-based
+alternative without spherical voxels (descriptor kind 'fpfh', the paper's "without SV" row):
+Open3D's FPFH at the keypoints over the same support radius as the patches.
 """
 from __future__ import annotations
 
@@ -17,7 +19,14 @@ from vrhcf_core.lrf import align_patches, compute_lrf
 from vrhcf_core.patches import extract_patches
 from vrhcf_core.voxelization import normalize_grid, spherical_voxelize
 
-__all__ = ['DescriptorExtractor', 'SphericalGrids', 'describe_keypoints', 'resolve_device']
+__all__ = ['DescriptorExtractor', 'SphericalGrids', 'describe_fpfh', 'describe_keypoints',
+           'resolve_device']
+
+# FPFH normals from a third of the feature radius (0.1 m for the paper's r = 0.3 m: 4 voxels of
+# 0.025 m, Open3D's tutorial ratio of normal to feature radius is 2 : 5 voxels).
+FPFH_NORMAL_RADIUS_RATIO = 1.0 / 3.0
+FPFH_NORMAL_MAX_NN = 30
+FPFH_FEATURE_MAX_NN = 200
 
 
 @dataclass
@@ -49,6 +58,48 @@ def describe_keypoints(points: np.ndarray, centers: np.ndarray, *, radius_m: flo
     grids = normalize_grid(grids, method=normalization)
     timings['voxelize'] = time.perf_counter() - start
     return SphericalGrids(grids=grids, lrf=lrf, counts=counts, timings=timings)
+
+
+def describe_fpfh(points: np.ndarray, centers: np.ndarray, *, radius_m: float) -> np.ndarray:
+    """FPFH (33 bins) of `centers` (K, 3) over the cloud `points` (N, 3), L2-normalized (K, 33).
+
+    Each centre must be a point of `points` (keypoints are sampled from the cloud); its FPFH uses
+    the neighbours within `radius_m` (at most FPFH_FEATURE_MAX_NN) and normals estimated within
+    `radius_m * FPFH_NORMAL_RADIUS_RATIO`. Computed on the part of the cloud that can influence
+    a centre (within 2 radii plus a normal radius), which gives the same features as the whole
+    cloud (test_descriptors_fpfh.py compares the two). Open3D's own `indices` argument is not
+    used: in Open3D 0.20 it gave histograms different from the whole-cloud computation.
+    """
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64)
+    centers = np.asarray(centers, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or centers.ndim != 2 or centers.shape[1] != 3:
+        raise ValueError(f'points and centers must have shape (N, 3) and (K, 3), got '
+                         f'{points.shape} and {centers.shape}')
+    if not (np.isfinite(radius_m) and radius_m > 0.0):
+        raise ValueError(f'radius_m must be finite and > 0, got {radius_m}')
+    if len(centers) == 0:
+        return np.zeros((0, 33), dtype=np.float32)
+    tree = cKDTree(points)
+    distance, _ = tree.query(centers)
+    if distance.max() > 1e-6:
+        raise ValueError(f'centers must be points of the cloud; one lies {distance.max():.3g} m '
+                         f'from it')
+    normal_radius_m = radius_m * FPFH_NORMAL_RADIUS_RATIO
+    reach = cKDTree(centers).query(points, distance_upper_bound=2.0 * radius_m
+                                   + normal_radius_m)[0]
+    support = points[np.isfinite(reach)]  # (N', 3), the centres included (distance 0)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(support))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
+        radius=normal_radius_m, max_nn=FPFH_NORMAL_MAX_NN))
+    feature = o3d.pipelines.registration.compute_fpfh_feature(
+        cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=FPFH_FEATURE_MAX_NN))
+    rows = cKDTree(support).query(centers)[1]  # (K,)
+    data = np.asarray(feature.data, dtype=np.float32).T[rows]  # (K, 33)
+    norms = np.linalg.norm(data, axis=1, keepdims=True)
+    return data / np.maximum(norms, 1e-12)
 
 
 def resolve_device(device: str) -> str:

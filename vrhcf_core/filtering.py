@@ -17,6 +17,12 @@ correspondence within ``inlier_threshold_m`` of it (so the fixed 80 % pruning do
 recall); the weights are the leading eigenvector of the returned set's soft compatibility
 matrix ``max(0, 1 - d^2 / sigma_d^2)`` (SC2-PCR's spectral weighting), scaled to a maximum of 1.
 
+``'hcf_layers'`` (the paper's output, an ablation of the consensus step above): the hierarchy
+alone; the last layer's set G^L (``ceil(keep_ratio^L * C)`` correspondences, at least
+``min_keep``) is returned with weight 1, so the pose is plain SVD on G^L as the paper writes it.
+With many outliers G^L still holds a share of them (each layer only drops the bottom
+``1 - keep_ratio``), which is why the default extends it by the consensus step.
+
 ``'sc2'`` (ablation): one SC2 matrix on all correspondences and the same consensus step, with no
 hierarchical pruning.
 
@@ -47,7 +53,7 @@ from vrhcf_core.pose import weighted_svd_batched
 
 __all__ = ['FILTER_METHODS', 'filter_correspondences', 'hierarchical_layers']
 
-FILTER_METHODS = ('hcf', 'seeded', 'sc2', 'none')
+FILTER_METHODS = ('hcf', 'hcf_layers', 'seeded', 'sc2', 'none')
 _SEED_CHUNK = 256  # seeds processed together by 'seeded'
 
 
@@ -424,9 +430,11 @@ def filter_correspondences(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Select consistent correspondences ``source_pts[i] <-> target_pts[i]`` (C, 3).
 
-    ``method``: ``'hcf'`` (paper), ``'seeded'`` (authors' code), ``'sc2'`` (single stage) or
-    ``'none'`` — see the module docstring. Options by method:
+    ``method``: ``'hcf'`` (paper's hierarchy + consensus), ``'hcf_layers'`` (the hierarchy's
+    G^L only, weight 1: the paper's G^L -> SVD), ``'seeded'`` (authors' code), ``'sc2'`` (single
+    stage) or ``'none'`` — see the module docstring. Options by method:
 
+    - hcf_layers: ``num_layers``, ``keep_ratio``, ``sigma_d_m``, ``min_keep``.
     - hcf / sc2: ``num_layers`` (hcf only; 0 equals sc2), ``keep_ratio`` per layer, ``min_keep``
       (a layer never prunes below it), ``num_seeds``, ``consensus_size`` (partners per seed),
       ``nms_radius_m`` (seed suppression on source positions).
@@ -472,6 +480,12 @@ def filter_correspondences(
     device = torch.device(device)
     with torch.inference_mode():
         source, target = _to_tensors(source_np, target_np, device)
+        if method == 'hcf_layers':
+            keep, _, _ = _layers(source, target, num_layers=int(num_layers),
+                                 keep_ratio=keep_ratio, sigma_d_m=sigma_d_m,
+                                 min_keep=int(min_keep))
+            return (torch.sort(keep).values.to(torch.int64).cpu().numpy(),
+                    np.ones(keep.numel(), dtype=np.float32))
         if method == 'seeded':
             keep, weights = _seeded(
                 source, target, sigma_d_m=sigma_d_m, inlier_threshold_m=inlier_threshold_m,

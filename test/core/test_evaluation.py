@@ -31,6 +31,59 @@ def test_summary_follows_the_paper_definitions():
     assert '| a | 50.0 | 50.0 | 50.0 |' in table
 
 
+class _Result:
+    """The fields `evaluate_method` reads from a registration result."""
+
+    def __init__(self, T, T_before=None):
+        self.transformation = T
+        self.transformation_before_refine = T_before
+        self.correspondences = np.zeros((0, 2), np.int64)
+        self.source_keypoints = self.target_keypoints = np.zeros((0, 3))
+        self.kept_mask = None
+        self.converged = True
+        self.num_correspondences = 0
+        self.timings = {'total': 1.0}
+
+
+class _Method:
+    def __init__(self, result):
+        self.result = result
+
+    def register(self, source, target):
+        return self.result
+
+
+class _Pair:
+    name, category = 'x/easy/000', 'x/easy'
+    T_target_source = np.eye(4)
+
+    def load(self):
+        return np.zeros((3, 3)), np.zeros((3, 3))
+
+
+def test_records_keep_the_pose_before_icp_apart_from_the_final_one():
+    from vrhcf_core.eval.evaluation import evaluate_method
+    from vrhcf_core.transforms import make_transform
+
+    rotation_20deg = np.array([[np.cos(np.radians(20)), -np.sin(np.radians(20)), 0.0],
+                               [np.sin(np.radians(20)), np.cos(np.radians(20)), 0.0],
+                               [0.0, 0.0, 1.0]])
+    before = make_transform(rotation_20deg, np.array([0.0, 0.5, 0.0]))
+    final = make_transform(np.eye(3), np.array([0.02, 0.0, 0.0]))
+    (rec,) = evaluate_method(_Method(_Result(final, before)), [_Pair()], method_name='m',
+                             progress=False)
+    assert rec.success and not rec.success_before
+    assert rec.re_before_deg == pytest.approx(20.0) and rec.te_before_m == pytest.approx(0.5)
+    assert rec.re_deg == pytest.approx(0.0, abs=1e-6) and rec.te_m == pytest.approx(0.02)
+    overall = summarize_records([rec])['m']['overall']
+    assert overall['RR'] == 1.0 and overall['RR_before'] == 0.0
+    assert math.isnan(overall['RE_before_deg'])  # no success before ICP to average over
+    # A method without a separate pre-ICP pose (a baseline) counts its final pose for both.
+    (plain,) = evaluate_method(_Method(_Result(final)), [_Pair()], method_name='p',
+                               progress=False)
+    assert plain.success_before and plain.te_before_m == pytest.approx(0.02)
+
+
 @pytest.fixture(scope='module')
 def tiny_3dcsr(tmp_path_factory):
     root = tmp_path_factory.mktemp('3dcsr')
@@ -48,9 +101,14 @@ def test_vrhcf_eval_writes_report_table_and_plots(tiny_3dcsr, tmp_path):
     report = json.loads(out.read_text())
     assert set(report['summary']) == {'vrhcf:handcrafted', 'icp'}
     assert len(report['records']) == 4
-    for per in report['summary'].values():
+    for method, per in report['summary'].items():
         assert {'kinect_sfm/easy', 'kinect_sfm/hard', 'overall'} <= set(per)
-        assert 0.0 <= per['overall']['RR'] <= 1.0
+        mine = [rec for rec in report['records'] if rec['method'] == method]
+        # The summary is its records: RR is the share of successes, and each success is the
+        # paper's RE < 15 deg and TE < 0.3 m recomputed from the record's own errors.
+        assert per['overall']['RR'] == pytest.approx(np.mean([rec['success'] for rec in mine]))
+        for rec in mine:
+            assert rec['success'] == (rec['re_deg'] < 15.0 and rec['te_m'] < 0.3)
         assert per['overall']['time_total_s'] > 0
     for rec in report['records']:
         assert math.isfinite(rec['re_deg']) and rec['error'] == ''

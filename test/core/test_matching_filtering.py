@@ -199,6 +199,33 @@ def test_hierarchy_alone_concentrates_inliers():
                                min_keep=30).size == 30
 
 
+def test_hcf_layers_is_the_hierarchy_into_plain_svd():
+    """'hcf_layers' (the paper's G^L -> SVD) returns exactly the hierarchy's survivors with
+    weight 1; at 90 % outliers G^L still holds outliers, so its SVD pose is clearly off where 'hcf'
+    (hierarchy + consensus) recovers the transform."""
+    rng = np.random.default_rng(7)
+    source, target, is_inlier, T = _outlier_correspondences(rng, count=1000,
+                                                            outlier_fraction=0.9)
+    keep, weights = filter_correspondences(source, target, method='hcf_layers')
+    np.testing.assert_array_equal(keep, hierarchical_layers(source, target))
+    np.testing.assert_array_equal(weights, np.ones(512, dtype=np.float32))
+    assert is_inlier[keep].mean() < 0.3  # 100 inliers among 512 survivors
+    re_layers, te_layers = registration_errors(weighted_svd(source[keep], target[keep]), T)
+    assert re_layers > 5.0 and te_layers > 0.06  # measured 9.6 deg, 0.13 m (uniform outliers
+    # partly cancel in the SVD, so the pose is off but not arbitrary)
+    keep_hcf, weights_hcf = filter_correspondences(source, target, method='hcf')
+    re_hcf, te_hcf = registration_errors(
+        weighted_svd(source[keep_hcf], target[keep_hcf], weights_hcf), T)
+    assert re_hcf < 2.0 and te_hcf < 0.05
+    # With few outliers the layers alone are enough.
+    source, target, is_inlier, T = _outlier_correspondences(rng, count=500,
+                                                            outlier_fraction=0.2)
+    keep, _ = filter_correspondences(source, target, method='hcf_layers', num_layers=2)
+    assert keep.size == 320 and is_inlier[keep].mean() == 1.0  # ceil(0.8 * ceil(0.8 * 500))
+    re_deg, te_m = registration_errors(weighted_svd(source[keep], target[keep]), T)
+    assert re_deg < 2.0 and te_m < 0.05
+
+
 def test_filter_none_keeps_everything(rng):
     source, target, _, _ = _outlier_correspondences(rng, count=200)
     keep, weights = filter_correspondences(source, target, method='none')
@@ -208,7 +235,7 @@ def test_filter_none_keeps_everything(rng):
 
 def test_filter_small_and_clean_inputs(rng):
     source = rng.uniform(-1.0, 1.0, (2, 3))
-    for method in ('hcf', 'seeded', 'sc2'):
+    for method in ('hcf', 'hcf_layers', 'seeded', 'sc2'):
         keep, weights = filter_correspondences(source, source, method=method)
         assert keep.size == 0 and weights.size == 0
     # Clean correspondences (fewer than the seeded consensus size of 200): all kept.

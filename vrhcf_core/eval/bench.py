@@ -5,21 +5,32 @@ fixed seeds, so every number in one run compares methods on identical pairs. Abl
 paper's Table 5 on the best available network preset (`fast` when its weights are shipped, else
 `handcrafted`): MSN vs whole-sphere normalization, SCG vs MNN, HCF vs no filtering (and a
 single-stage SC2).
+
+`run_ablations` (`vrhcf bench --ablations`) is the paper's Table 5 on its own: the full method and
+one row per component taken out, each on the same pairs, repeated over several suite seeds (each
+seed a fresh suite and the pipeline's own seed), reported as mean +- sample standard deviation
+over the seeds, with RE / TE before and after ICP and each row's paired RR difference to the
+full method. See `ablation_rows` for what replaces each component.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
+import json
 import logging
+import math
+from pathlib import Path
 import sys
 import time
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
 from vrhcf_core.config import RegistrationConfig
-from vrhcf_core.eval.evaluation import evaluate_method, write_report
+from vrhcf_core.eval.evaluation import PairRecord, evaluate_method, summarize_records, write_report
 
-__all__ = ['SimulatedPair', 'bench_methods', 'make_suite', 'run_bench']
+__all__ = ['AblationRow', 'SimulatedPair', 'ablation_markdown', 'ablation_rows',
+           'aggregate_ablations', 'bench_methods', 'make_suite', 'run_ablations', 'run_bench',
+           'suite_seed']
 
 LOGGER = logging.getLogger(__name__)
 SCENARIOS = ('kinect-sfm', 'kinect-lidar')
@@ -27,6 +38,13 @@ DIFFICULTIES = ('easy', 'hard')
 SUITE_SEED = 20240710  # fixed: the standard suite never changes between runs
 FPFH_VOXELS_M = (0.03, 0.05, 0.08)
 SPHERE_ABLATION_WEIGHTS = 'fast_sphere'  # shipped weights of the retrained sphere ablation
+ABLATION_SEEDS = (0, 1, 2)
+_SUITE_SEED_STRIDE = 10_000_019  # > every offset make_suite adds, so suites never share a pair
+# Table columns: the overall statistic and how it is printed (percent or not, digits).
+ABLATION_METRICS = (('RR', True, 1), ('IR', True, 1), ('FMR', True, 1),
+                    ('RR_before', True, 1), ('RE_before_deg', False, 2),
+                    ('TE_before_m', False, 3), ('RE_deg', False, 2), ('TE_m', False, 3),
+                    ('time_total_s', False, 2))
 
 
 @dataclass
@@ -153,4 +171,199 @@ def run_bench(*, pairs_per_category: int, quick: bool, device: str = 'auto', see
                           extra={'wall_time_s': wall, 'baseline_voxels_m': voxels,
                                  'pairs_per_category': pairs_per_category, 'quick': quick})
     print(f'bench wall time {wall:.0f} s', file=sys.stderr)
+    return report
+
+
+# --------------------------------------------------------------------------- Table 5 ablations
+
+
+@dataclass(frozen=True)
+class AblationRow:
+    """One row of the Table-5-shaped ablation: which components are on, and its configuration."""
+
+    label: str
+    msn: str  # 'yes' | 'no' | 'n/a' (no spherical voxels to normalize)
+    sv: str  # spherical voxel descriptor: 'yes' | 'no'
+    scg: str  # 'yes' | 'no'
+    hcf: str  # 'yes' | 'no' | 'G^L->SVD'
+    config: RegistrationConfig
+
+
+def suite_seed(seed: int) -> int:
+    """Suite seed of ablation seed `seed`; seed 0 is the standard `vrhcf bench` suite."""
+    return SUITE_SEED + _SUITE_SEED_STRIDE * int(seed)
+
+
+def ablation_rows(base: Optional[RegistrationConfig] = None) -> list[AblationRow]:
+    """The full method and one row per component the paper's Table 5 takes out.
+
+    - without MSN: whole-sphere normalization with the network retrained on sphere grids (the
+      shipped `fast_sphere` weights); for the handcrafted descriptor, no training is involved.
+      Left out (with a warning) when the base is a network preset and those weights are missing.
+    - without SV: FPFH at the same keypoints over the same radius instead of the spherical voxel
+      descriptor (descriptor kind 'fpfh'), then SCG + HCF as in the full method.
+    - without SCG: mutual nearest neighbours instead of soft correspondences.
+    - without HCF: no filtering, RANSAC over all SCG matches (a robust estimator, as in the
+      paper's row: plain SVD over all matches cannot succeed and would say nothing).
+    - HCF G^L->SVD: the hierarchy's last layer straight into SVD, as the paper writes it,
+      instead of this project's consensus extension (filtering.py).
+    """
+    from vrhcf_core.weights import has_shipped_weights
+
+    base = base if base is not None else RegistrationConfig.preset(_network_preset())
+    network = base.descriptor.kind == 'network'
+    rows = [AblationRow('full', 'yes', 'yes', 'yes', 'yes', base)]
+    sphere = base.with_stage(voxel_grid={'normalization': 'sphere'})
+    if not network:
+        rows.append(AblationRow('w/o MSN (sphere norm.)', 'no', 'yes', 'yes', 'yes', sphere))
+    elif has_shipped_weights(SPHERE_ABLATION_WEIGHTS):
+        rows.append(AblationRow('w/o MSN (sphere norm., retrained)', 'no', 'yes', 'yes', 'yes',
+                                replace(sphere, weights_preset=SPHERE_ABLATION_WEIGHTS)))
+    else:
+        LOGGER.warning('ablations: no %s weights shipped; the w/o MSN row is left out (an MSN '
+                       'network fed sphere grids would not be the ablation)',
+                       SPHERE_ABLATION_WEIGHTS)
+    rows += [
+        AblationRow('w/o SV (FPFH descriptor)', 'n/a', 'no', 'yes', 'yes',
+                    base.with_stage(descriptor={'kind': 'fpfh'})),
+        AblationRow('w/o SCG (MNN)', 'yes', 'yes', 'no', 'yes',
+                    base.with_stage(matching={'method': 'mnn'})),
+        AblationRow('w/o HCF (RANSAC on all matches)', 'yes', 'yes', 'yes', 'no',
+                    base.with_stage(filtering={'method': 'none'}, pose={'method': 'ransac'})),
+        AblationRow('HCF G^L->SVD (paper output)', 'yes', 'yes', 'yes', 'G^L->SVD',
+                    base.with_stage(filtering={'method': 'hcf_layers'})),
+    ]
+    return rows
+
+
+def _make_registrar(config: RegistrationConfig, device: str):
+    from vrhcf_core.registrar import Registrar
+
+    if config.descriptor.kind != 'fpfh':
+        return Registrar(config, device=device)
+    return _fpfh_registrar_class()(config, device=device)
+
+
+def _fpfh_registrar_class():
+    from vrhcf_core.descriptors import describe_fpfh
+    from vrhcf_core.registrar import Registrar
+
+    class FpfhRegistrar(Registrar):
+        """The registrar with FPFH at the keypoints in place of the spherical voxel stages.
+
+        Until `Registrar` dispatches descriptor kind 'fpfh' itself, the ablation swaps only the
+        description step; every other stage is the registrar's own.
+        """
+
+        def _describe(self, points, centers, rng, timings):
+            start = time.perf_counter()
+            descriptors = describe_fpfh(points, centers, radius_m=self.config.patches.radius_m)
+            timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
+            return descriptors
+
+    return FpfhRegistrar
+
+
+def _spread(values: Sequence[float]) -> dict:
+    finite = [float(v) for v in values if v is not None and math.isfinite(v)]
+    if not finite:
+        return {'mean': float('nan'), 'std': float('nan'), 'min': float('nan'),
+                'max': float('nan'), 'n': 0}
+    return {'mean': float(np.mean(finite)),
+            'std': float(np.std(finite, ddof=1)) if len(finite) > 1 else 0.0,
+            'min': float(np.min(finite)), 'max': float(np.max(finite)), 'n': len(finite)}
+
+
+def aggregate_ablations(per_seed: dict[str, dict[int, dict]]) -> dict[str, dict]:
+    """{row: {seed: overall stats}} -> {row: {metric: spread, 'dRR_vs_full': spread}}.
+
+    `dRR_vs_full` is the paired difference (row RR - full RR) seed by seed: the rows share the
+    pairs of a seed, so this spread is the one that says whether a row differs from the full
+    method; a row whose |mean| is below its std did not differ beyond the seed-to-seed noise.
+    """
+    full = per_seed.get('full', {})
+    out = {}
+    for label, seeds in per_seed.items():
+        row = {metric: _spread([stats[metric] for stats in seeds.values()])
+               for metric, _, _ in ABLATION_METRICS}
+        row['dRR_vs_full'] = _spread([stats['RR'] - full[seed]['RR']
+                                      for seed, stats in seeds.items() if seed in full])
+        out[label] = row
+    return out
+
+
+def _cell(spread: dict, pct: bool, digits: int) -> str:
+    if not spread['n']:
+        return '-'
+    scale = 100.0 if pct else 1.0
+    return f'{scale * spread["mean"]:.{digits}f} ± {scale * spread["std"]:.{digits}f}'
+
+
+def ablation_markdown(rows: Sequence[AblationRow], aggregate: dict, *, seeds: Sequence[int],
+                      pairs: int, title: str = '') -> str:
+    """Table-5-shaped markdown: component columns, then mean ± std over the seeds."""
+    heads = ['RR %', 'IR %', 'FMR %', 'RR before ICP %', 'RE before deg', 'TE before m',
+             'RE deg', 'TE m', 'time s']
+    lines = [f'### {title}' if title else '', '',
+             f'{pairs} pairs per seed, seeds {list(seeds)}; mean ± sample std over the seeds; '
+             'RE / TE over the successful pairs; ΔRR: paired difference to the full method '
+             '(percentage points).', '',
+             '| ablation | MSN | SV | SCG | HCF | ' + ' | '.join(heads) + ' | ΔRR vs full pp |',
+             '|' + '---|' * (len(heads) + 6)]
+    for row in rows:
+        stats = aggregate.get(row.label)
+        if stats is None:
+            continue
+        cells = [_cell(stats[metric], pct, digits) for metric, pct, digits in ABLATION_METRICS]
+        lines.append(f'| {row.label} | {row.msn} | {row.sv} | {row.scg} | {row.hcf} | '
+                     + ' | '.join(cells) + f' | {_cell(stats["dRR_vs_full"], True, 1)} |')
+    return '\n'.join(lines).strip() + '\n'
+
+
+def run_ablations(*, pairs_per_category: int, seeds: Sequence[int] = ABLATION_SEEDS,
+                  device: str = 'auto', output: Optional[str] = None,
+                  markdown: Optional[str] = None, base: Optional[RegistrationConfig] = None,
+                  scenarios: Sequence[str] = SCENARIOS,
+                  difficulties: Sequence[str] = DIFFICULTIES, progress: bool = True) -> dict:
+    """The Table-5-shaped ablation over `seeds`; writes JSON / markdown, prints the table."""
+    seeds = [int(s) for s in seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f'seeds: need distinct suite seeds, got {seeds}')
+    if pairs_per_category < 1:
+        raise ValueError(f'pairs_per_category: must be >= 1, got {pairs_per_category}')
+    start = time.perf_counter()
+    rows = ablation_rows(base)
+    per_seed: dict[str, dict[int, dict]] = {row.label: {} for row in rows}
+    records: list[PairRecord] = []
+    for seed in seeds:
+        suite = make_suite(pairs_per_category, seed=suite_seed(seed), scenarios=scenarios,
+                           difficulties=difficulties, progress=progress)
+        for row in rows:
+            method = _make_registrar(replace(row.config, seed=seed), device)
+            name = f'{row.label} [seed {seed}]'
+            print(f'ablations: {name}', file=sys.stderr)
+            mine = evaluate_method(method, suite, method_name=name, progress=progress)
+            per_seed[row.label][seed] = summarize_records(mine)[name]['overall']
+            records += mine
+    aggregate = aggregate_ablations(per_seed)
+    wall = time.perf_counter() - start
+    pairs = len(scenarios) * len(difficulties) * pairs_per_category
+    table = ablation_markdown(rows, aggregate, seeds=seeds, pairs=pairs,
+                              title=f'vrhcf bench --ablations (base {rows[0].config.name}, '
+                                    f'wall {wall:.0f} s)')
+    report = {
+        'base_preset': rows[0].config.name, 'seeds': seeds,
+        'suite_seeds': [suite_seed(s) for s in seeds], 'pairs_per_seed': pairs,
+        'rows': [{k: v for k, v in asdict(row).items() if k != 'config'} for row in rows],
+        'aggregate': aggregate,
+        'per_seed': {label: {str(s): stats for s, stats in seeds_.items()}
+                     for label, seeds_ in per_seed.items()},
+        'records': [asdict(r) for r in records], 'wall_time_s': wall,
+    }
+    for path, text in ((output, json.dumps(report, indent=2, default=float) + '\n'),
+                       (markdown, table)):
+        if path:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            Path(path).write_text(text, encoding='utf-8')
+    print(table)
     return report

@@ -3,7 +3,9 @@
 Metrics follow the paper's appendix: RE (geodesic, deg) and TE (m) against the ground truth,
 RR (RE < 15 deg and TE < 0.3 m), IR (share of the final, filtered correspondences within 0.1 m
 under the ground truth), FMR (share of pairs whose raw feature matches have IR > 0.05), plus the
-runtime split into feature / pose / total as in the paper's runtime table.
+runtime split into feature / pose / total as in the paper's runtime table. RE / TE / RR are also
+kept for the pose before ICP (`transformation_before_refine`; a method without one counts its
+final pose), so that the global registration and the refinement can be told apart.
 """
 from __future__ import annotations
 
@@ -49,10 +51,15 @@ class PairRecord:
     time_pose_s: float
     time_total_s: float
     error: str = ''
+    re_before_deg: float = math.inf  # the pose before ICP refinement (or the final pose)
+    te_before_m: float = math.inf
+    success_before: bool = False
 
 
 def _record(method_name: str, pair, result, T_gt: np.ndarray, elapsed: float) -> PairRecord:
     T = result.transformation
+    T_before = getattr(result, 'transformation_before_refine', None)
+    T_before = T if T_before is None else np.asarray(T_before)
     corr = result.correspondences
     src = result.source_keypoints[corr[:, 0]] if len(corr) else np.zeros((0, 3))
     tgt = result.target_keypoints[corr[:, 1]] if len(corr) else np.zeros((0, 3))
@@ -67,7 +74,10 @@ def _record(method_name: str, pair, result, T_gt: np.ndarray, elapsed: float) ->
         converged=bool(result.converged), num_correspondences=int(result.num_correspondences),
         time_feature_s=float(result.timings.get('feature_total', 0.0)),
         time_pose_s=float(result.timings.get('pose_total', 0.0)),
-        time_total_s=float(result.timings.get('total', elapsed)))
+        time_total_s=float(result.timings.get('total', elapsed)),
+        re_before_deg=float(rotation_error_deg(T_before[:3, :3], T_gt[:3, :3])),
+        te_before_m=float(translation_error_m(T_before[:3, 3], T_gt[:3, 3])),
+        success_before=bool(registration_success(T_before, T_gt)))
 
 
 def evaluate_method(method, pairs: Sequence, *, method_name: str,
@@ -97,6 +107,7 @@ def evaluate_method(method, pairs: Sequence, *, method_name: str,
 def _stats(records: Sequence[PairRecord]) -> dict:
     n = len(records)
     ok = [r for r in records if r.success]
+    ok_before = [r for r in records if r.success_before]
     def mean(values):
         return float(np.mean(values)) if len(values) else float('nan')
 
@@ -105,6 +116,9 @@ def _stats(records: Sequence[PairRecord]) -> dict:
         'RR': len(ok) / n if n else float('nan'),
         'RE_deg': mean([r.re_deg for r in ok]),  # over successful pairs, as the paper
         'TE_m': mean([r.te_m for r in ok]),
+        'RR_before': len(ok_before) / n if n else float('nan'),  # the pose before ICP
+        'RE_before_deg': mean([r.re_before_deg for r in ok_before]),
+        'TE_before_m': mean([r.te_before_m for r in ok_before]),
         'IR': mean([r.inlier_ratio for r in records]),
         'FMR': mean([float(r.match_inlier_ratio > FMR_TAU) for r in records]),
         'time_feature_s': mean([r.time_feature_s for r in records]),
