@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import math
 from typing import Any, Optional
 
+from vrhcf_core.errors import VrhcfError
+
 __all__ = [
     'AcceptanceConfig', 'ConfigError', 'DescriptorConfig', 'FilterConfig', 'KeypointConfig',
     'MatchingConfig', 'NetworkConfig', 'PatchConfig', 'PoseConfig', 'PreprocessConfig',
@@ -20,7 +22,7 @@ __all__ = [
 ]
 
 
-class ConfigError(ValueError):
+class ConfigError(VrhcfError):
     """A configuration value is out of its valid range."""
 
 
@@ -202,21 +204,26 @@ class PoseConfig:
 
 @dataclass(frozen=True)
 class AcceptanceConfig:
-    """When a result counts as converged (anything less is `converged=False`, not an error)."""
+    """When a result counts as converged (anything less is `converged=False`, not an error).
+
+    The verdict is `vrhcf_core.scoring.judge`: enough consistent correspondences, and the
+    calibrated `confidence` (the probability that the pose is right, from signals that hold on
+    partial overlap) at least `min_confidence`. The confidence model is fitted by
+    `vrhcf fit-confidence` and shipped as `vrhcf_core/weights/<preset>_confidence.json`.
+    """
 
     min_inliers: int = 10
     min_inlier_ratio: float = 0.0
-    overlap_threshold_m: float = 0.1  # fitness: share of source points within this of target
-    # Measured on 24 simulated cross-source pairs with the trained fast preset: every correct
-    # result had fitness >= 0.81, every wrong one <= 0.62 (inlier counts overlap far more).
-    min_fitness: float = 0.7
+    min_confidence: float = 0.5
+    overlap_threshold_m: float = 0.1  # fitness: share of points within this of the other cloud
+    confidence_model: str = ''  # JSON path; '' = the preset's shipped model (else fast's)
 
     def __post_init__(self) -> None:
         _check(self.min_inliers >= 3, 'min_inliers', f'must be >= 3, got {self.min_inliers}')
         _check(0.0 <= self.min_inlier_ratio <= 1.0, 'min_inlier_ratio',
                f'must be in [0, 1], got {self.min_inlier_ratio}')
-        _check(0.0 <= self.min_fitness <= 1.0, 'min_fitness',
-               f'must be in [0, 1], got {self.min_fitness}')
+        _check(0.0 <= self.min_confidence <= 1.0, 'min_confidence',
+               f'must be in [0, 1], got {self.min_confidence}')
         _check(self.overlap_threshold_m > 0.0, 'overlap_threshold_m',
                f'must be > 0, got {self.overlap_threshold_m}')
 

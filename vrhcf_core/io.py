@@ -7,6 +7,8 @@ import warnings
 
 import numpy as np
 
+from vrhcf_core.errors import VrhcfError
+
 __all__ = ['CloudFileError', 'read_matrix', 'read_point_cloud', 'write_matrix',
            'SUPPORTED_CLOUD_SUFFIXES']
 
@@ -14,7 +16,7 @@ PathLike = Union[str, Path]
 SUPPORTED_CLOUD_SUFFIXES = ('.ply', '.pcd', '.npy', '.xyz', '.txt', '.pts')
 
 
-class CloudFileError(ValueError):
+class CloudFileError(VrhcfError):
     """A file could not be read as a point cloud or a matrix; the message names the path."""
 
 

@@ -19,10 +19,12 @@ from typing import Any
 
 import numpy as np
 
+from vrhcf_core.errors import VrhcfError
+
 __all__ = ['InputError', 'as_generator', 'sanitize_points', 'preprocess_cloud', 'voxel_downsample']
 
 
-class InputError(ValueError):
+class InputError(VrhcfError):
     """Input points or options that cannot be used (wrong shape, empty, non-numeric, ...)."""
 
 

@@ -13,7 +13,7 @@ an exception; only unusable input (wrong shape, nothing finite) raises `InputErr
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import logging
 from pathlib import Path
 import time
@@ -22,21 +22,55 @@ from typing import Optional, Union
 import numpy as np
 from scipy.spatial import cKDTree
 
-from vrhcf_core.config import RegistrationConfig
+from vrhcf_core.config import AcceptanceConfig, RegistrationConfig
 from vrhcf_core.descriptors import DescriptorExtractor, describe_keypoints, resolve_device
 from vrhcf_core.filtering import filter_correspondences
 from vrhcf_core.keypoints import sample_keypoints
 from vrhcf_core.matching import match_descriptors
-from vrhcf_core.pose import count_inliers, ransac_pose, refine_icp, weighted_svd
+from vrhcf_core.pose import ransac_pose, refine_icp, weighted_svd
 from vrhcf_core.preprocess import InputError, preprocess_cloud, sanitize_points
-from vrhcf_core.transforms import apply_transform
+from vrhcf_core.scoring import (
+    ConfidenceModel,
+    Evidence,
+    compute_evidence,
+    confidence_model_path,
+    fitness,
+    inlier_mask,
+    judge,
+    load_confidence_model,
+)
+from vrhcf_core.transforms import apply_transform, make_transform
 
-__all__ = ['InputError', 'Registrar', 'RegistrationResult', 'build_network', 'default_preset']
+__all__ = ['CloudFeatures', 'InputError', 'Registrar', 'RegistrationResult', 'build_network',
+           'default_preset']
 
 LOGGER = logging.getLogger(__name__)
 MIN_POINTS = 16  # below this after preprocessing no patch statistics make sense
 FITNESS_SAMPLE = 5000  # source points used to estimate the overlap fitness
 ICP_MAX_POINTS = 10000  # ICP only polishes; a random subset is enough and bounds its time
+
+
+SIDES = ('source', 'target')
+
+
+@dataclass
+class CloudFeatures:
+    """One cloud, preprocessed and described: what `Registrar.describe` returns."""
+
+    side: str  # 'source' | 'target' (each side has its own preprocessing)
+    points: np.ndarray  # (N, 3) float32 after preprocessing
+    keypoints: np.ndarray  # (K, 3) float32
+    descriptors: np.ndarray  # (K, D) float32, L2-normalized
+    sample: np.ndarray  # (S, 3) fixed subset of points that scores candidate poses
+    timings: dict = field(default_factory=dict)  # seconds of preprocess .. descriptor
+    _tree: Optional[cKDTree] = field(default=None, repr=False)
+
+    @property
+    def tree(self) -> cKDTree:
+        """KD-tree of `points`, built once on first use (cached with the features)."""
+        if self._tree is None:
+            self._tree = cKDTree(self.points)
+        return self._tree
 
 
 @dataclass
@@ -58,6 +92,10 @@ class RegistrationResult:
     timings: dict = field(default_factory=dict)  # seconds per stage, 'feature', 'pose', 'total'
     message: str = ''
     preset: str = ''
+    confidence: float = 0.0  # calibrated probability that the pose is right (higher is better)
+    reason: str = ''  # '' when converged, else a key of vrhcf_core.scoring.REASONS
+    transformation_before_refine: Optional[np.ndarray] = None  # (4, 4) pose before ICP
+    evidence: Optional[Evidence] = None  # what confidence and the verdict were computed from
 
     @property
     def inlier_ratio(self) -> float:
@@ -75,6 +113,9 @@ class RegistrationResult:
             'timings': {k: float(v) for k, v in self.timings.items()},
             'message': self.message,
             'preset': self.preset,
+            'confidence': float(self.confidence),
+            'reason': self.reason,
+            'evidence': self.evidence.to_dict() if self.evidence is not None else None,
         }
 
 
@@ -116,6 +157,20 @@ def _load_model(config: RegistrationConfig, weights: Optional[Union[str, Path]],
     return model.to(device).eval()
 
 
+def _load_confidence(config: RegistrationConfig) -> Optional[ConfidenceModel]:
+    """The configured confidence model, else the preset's shipped one, else fast's; None when
+    there is none (every result is then rejected: nothing is trusted uncalibrated)."""
+    if config.acceptance.confidence_model:
+        return load_confidence_model(config.acceptance.confidence_model)
+    for preset in (config.weights_preset or config.name, 'fast'):
+        path = confidence_model_path(preset)
+        if path.is_file():
+            return load_confidence_model(path)
+    LOGGER.warning('no confidence model for preset %r (nor fast); results will not converge '
+                   'until one is fitted with `vrhcf fit-confidence`', config.name)
+    return None
+
+
 class Registrar:
     """Registers a source cloud to a target cloud with one fixed configuration.
 
@@ -133,15 +188,25 @@ class Registrar:
             model = _load_model(self.config, weights, self.device)
         self.extractor = DescriptorExtractor(model, device=self.device,
                                              batch_size=self.config.descriptor.batch_size)
+        self.confidence_model = _load_confidence(self.config)
+
+    @property
+    def acceptance(self) -> AcceptanceConfig:
+        """The acceptance in force; `set_acceptance` replaces it for later registrations."""
+        return self.config.acceptance
+
+    def set_acceptance(self, acceptance: AcceptanceConfig) -> None:
+        """Use `acceptance` from the next `register` call on (one attribute swap, so a call in
+        progress on another thread finishes with the configuration it started with)."""
+        if not isinstance(acceptance, AcceptanceConfig):
+            raise TypeError(f'acceptance: expected AcceptanceConfig, got '
+                            f'{type(acceptance).__name__}')
+        self.config = replace(self.config, acceptance=acceptance)
 
     def warmup(self) -> None:
         """Register one synthetic room-sized pair, so lazy library initialisation (Open3D's
         registration pipeline, torch kernels) and the allocator's growth to working size happen
         now rather than during the first real pairs (a node's memory then stays flat)."""
-        from dataclasses import replace
-
-        from vrhcf_core.transforms import make_transform
-
         rng = np.random.default_rng(0)
         n = 6000
         room = [np.c_[rng.uniform(0, 4, n), rng.uniform(0, 4, n), np.zeros(n)],
@@ -164,35 +229,68 @@ class Registrar:
             kp, num_keypoints=capped, min_keypoints=min(kp.min_keypoints, capped)))
         warm.register(source, target)
 
-    def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
-        """Estimate T_target_source for source (N, 3) and target (M, 3) clouds in metres."""
+    def describe(self, points: np.ndarray, *, side: str) -> CloudFeatures:
+        """Preprocess one cloud and describe its keypoints (the per-cloud half of `register`).
+
+        `side` ('source' | 'target') picks that side's preprocessing. The result depends only on
+        the cloud, the configuration and the seed, so a caller that pairs one cloud with several
+        others (a 10 Hz LiDAR against a 30 Hz camera) computes it once and passes it to
+        `register_features`.
+        """
+        if side not in SIDES:
+            raise ValueError(f'side: must be one of {SIDES}, got {side!r}')
         cfg = self.config
-        rng = np.random.default_rng(cfg.seed)
+        rng = np.random.default_rng([cfg.seed, SIDES.index(side)])  # one stream per side
         timings: dict[str, float] = {}
-        start_total = time.perf_counter()
-
         start = time.perf_counter()
-        source_raw = sanitize_points(source, name='source')
-        target_raw = sanitize_points(target, name='target')
-        source_pts = _preprocess(source_raw, cfg.source_preprocess, rng)  # (N', 3)
-        target_pts = _preprocess(target_raw, cfg.target_preprocess, rng)  # (M', 3)
+        raw = sanitize_points(points, name=side)
+        preprocess = cfg.source_preprocess if side == 'source' else cfg.target_preprocess
+        cloud = _preprocess(raw, preprocess, rng)  # (N', 3)
         timings['preprocess'] = time.perf_counter() - start
-        if min(len(source_pts), len(target_pts)) < MIN_POINTS:
-            return self._failed(timings, start_total,
-                                f'too few points after preprocessing (source {len(source_pts)}, '
-                                f'target {len(target_pts)}; need {MIN_POINTS})')
-
+        if len(cloud) < MIN_POINTS:
+            empty = np.zeros((0, 3), np.float32)
+            return CloudFeatures(side, cloud, empty, np.zeros((0, 1), np.float32), cloud,
+                                 timings)
         start = time.perf_counter()
         kp = cfg.keypoints
-        source_idx = sample_keypoints(source_pts, _keypoint_count(source_pts, kp),
-                                      method=kp.method, rng=rng)
-        target_idx = sample_keypoints(target_pts, _keypoint_count(target_pts, kp),
-                                      method=kp.method, rng=rng)
-        source_kp, target_kp = source_pts[source_idx], target_pts[target_idx]  # (Ks, 3), (Kt, 3)
+        idx = sample_keypoints(cloud, _keypoint_count(cloud, kp), method=kp.method, rng=rng)
+        keypoints = cloud[idx]  # (K, 3)
         timings['keypoints'] = time.perf_counter() - start
+        descriptors = self._describe(cloud, keypoints, rng, timings)  # (K, D)
+        sample = _cap(cloud, FITNESS_SAMPLE, rng)  # (<= FITNESS_SAMPLE, 3) scores every pose
+        return CloudFeatures(side, cloud, keypoints, descriptors, sample, timings)
 
-        source_desc = self._describe(source_pts, source_kp, rng, timings)  # (Ks, D)
-        target_desc = self._describe(target_pts, target_kp, rng, timings)  # (Kt, D)
+    def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
+        """Estimate T_target_source for source (N, 3) and target (M, 3) clouds in metres."""
+        start_total = time.perf_counter()
+        return self.register_features(self.describe(source, side='source'),
+                                      self.describe(target, side='target'),
+                                      start_time=start_total)
+
+    def register_features(self, source: CloudFeatures, target: CloudFeatures, *,
+                          start_time: Optional[float] = None) -> RegistrationResult:
+        """The pair half of `register`: matching, filtering, pose, refinement and the verdict.
+
+        `timings` counts the clouds' own description time too (it was spent for this result,
+        even when a cache computed it earlier)."""
+        if (source.side, target.side) != ('source', 'target'):
+            raise ValueError(f'register_features: expected source and target features, got '
+                             f'{source.side} and {target.side}')
+        cfg = self.config  # one snapshot: set_acceptance on another thread affects the next call
+        start_total = time.perf_counter() if start_time is None else start_time
+        rng = np.random.default_rng([cfg.seed, len(SIDES)])
+        timings: dict[str, float] = {}
+        for features in (source, target):
+            for key, value in features.timings.items():
+                timings[key] = timings.get(key, 0.0) + value
+        source_pts, target_pts = source.points, target.points
+        if min(len(source.keypoints), len(target.keypoints)) == 0:
+            return self._failed(timings, start_total,
+                                f'too few points after preprocessing (source {len(source_pts)}, '
+                                f'target {len(target_pts)}; need {MIN_POINTS})',
+                                'too_few_points')
+        source_kp, target_kp = source.keypoints, target.keypoints  # (Ks, 3), (Kt, 3)
+        source_desc, target_desc = source.descriptors, target.descriptors  # (Ks, D), (Kt, D)
 
         start = time.perf_counter()
         m = cfg.matching
@@ -214,44 +312,71 @@ class Registrar:
         start = time.perf_counter()
         T, message = self._estimate_pose(corr_source[keep], corr_target[keep], weights)
         timings['pose'] = time.perf_counter() - start
+        T_before_refine = T
 
-        target_tree = cKDTree(target_pts)
-        # one fixed subset of the source scores every candidate transform (ICP's and the final)
-        fitness_sample = _cap(source_pts, FITNESS_SAMPLE, rng)  # (<= FITNESS_SAMPLE, 3)
-        threshold_m = cfg.acceptance.overlap_threshold_m
-        fitness = None
+        target_tree = target.tree
+        # one fixed subset of each cloud scores every candidate transform (ICP's and the final)
+        source_sample, target_sample = source.sample, target.sample
         if cfg.pose.icp_refine and message == '':
             start = time.perf_counter()
-            T, fitness = self._refine(source_pts, target_pts, T, target_tree, fitness_sample,
-                                      rng)
+            T = self._refine(source_pts, target_pts, T, target_tree, source_sample, rng)
             timings['refine'] = time.perf_counter() - start
 
-        inlier_mask = count_inliers(corr_source, corr_target, T,
-                                    threshold_m=cfg.pose.inlier_threshold_m)
-        num_inliers = int(inlier_mask.sum())
-        residuals = np.linalg.norm(apply_transform(corr_source[inlier_mask], T)
-                                   - corr_target[inlier_mask], axis=1)
-        rmse = float(np.sqrt(np.mean(residuals ** 2))) if num_inliers else float('inf')
-        if fitness is None:
-            fitness = _overlap(fitness_sample, target_tree, T, threshold_m)
-
-        acc = cfg.acceptance
-        ratio = num_inliers / max(len(pairs), 1)
-        if message == '' and num_inliers < acc.min_inliers:
-            message = f'only {num_inliers} consistent correspondences (need {acc.min_inliers})'
-        elif message == '' and ratio < acc.min_inlier_ratio:
-            message = f'inlier ratio {ratio:.3f} below {acc.min_inlier_ratio:.3f}'
-        elif message == '' and fitness < acc.min_fitness:
-            message = (f'fitness {fitness:.3f} below {acc.min_fitness:.3f}: the aligned source '
-                       f'does not lie on the target')
+        start = time.perf_counter()
+        evidence = compute_evidence(
+            T, corr_source, corr_target, source_keypoints=source_kp, target_keypoints=target_kp,
+            source_sample=source_sample, target_sample=target_sample, target_tree=target_tree,
+            inlier_threshold_m=cfg.pose.inlier_threshold_m,
+            overlap_threshold_m=cfg.acceptance.overlap_threshold_m,
+            second_inliers=self._second_hypothesis_inliers(T, corr_source, corr_target), rng=rng)
+        confidence = (self.confidence_model.predict(evidence.features())
+                      if self.confidence_model is not None else 0.0)
+        timings['scoring'] = time.perf_counter() - start
+        mask = inlier_mask(corr_source, corr_target, T, threshold_m=cfg.pose.inlier_threshold_m)
+        if message:
+            reason = 'pose_failed'
+        else:
+            verdict = judge(num_inliers=evidence.num_inliers, num_correspondences=len(pairs),
+                            confidence=confidence, acceptance=cfg.acceptance)
+            reason, message = verdict.reason, verdict.message
+            if self.confidence_model is None and reason == 'min_confidence':
+                message = 'no confidence model: fit one with `vrhcf fit-confidence`'
         timings['total'] = time.perf_counter() - start_total
         _derived_timings(timings)
         return RegistrationResult(
-            transformation=T, converged=message == '', fitness=fitness, inlier_rmse=rmse,
-            num_inliers=num_inliers, num_correspondences=len(pairs), correspondences=pairs,
-            inlier_mask=inlier_mask, source_keypoints=source_kp, target_keypoints=target_kp,
-            scores=scores, kept_mask=kept_mask, timings=timings, message=message,
-            preset=cfg.name)
+            transformation=T, converged=reason == '', fitness=evidence.fitness,
+            inlier_rmse=evidence.inlier_rmse_m, num_inliers=evidence.num_inliers,
+            num_correspondences=len(pairs), correspondences=pairs, inlier_mask=mask,
+            source_keypoints=source_kp, target_keypoints=target_kp, scores=scores,
+            kept_mask=kept_mask, timings=timings, message=message, preset=cfg.name,
+            confidence=confidence, reason=reason, transformation_before_refine=T_before_refine,
+            evidence=evidence)
+
+    def _second_hypothesis_inliers(self, T, corr_source, corr_target) -> int:
+        """Inliers of the best pose among the correspondences that T does not explain.
+
+        Repetitive structure (parallel walls, a row of shelves) gives a wrong pose a rival
+        nearly as good; a right pose usually has none. The rival comes from the same filter
+        and pose estimator run on the correspondences left once T's inliers (at twice the
+        threshold) are removed.
+        """
+        cfg = self.config
+        threshold = cfg.pose.inlier_threshold_m
+        rest = ~inlier_mask(corr_source, corr_target, T, threshold_m=2.0 * threshold)
+        if rest.sum() < max(cfg.acceptance.min_inliers, 3):
+            return 0
+        f = cfg.filtering
+        keep, weights = filter_correspondences(corr_source[rest], corr_target[rest],
+                                               method=f.method, num_layers=f.num_layers,
+                                               keep_ratio=f.keep_ratio, sigma_d_m=f.sigma_d_m)
+        if len(keep) < 3:
+            return 0
+        try:
+            rival = weighted_svd(corr_source[rest][keep], corr_target[rest][keep], weights)
+        except ValueError:  # degenerate remainder
+            return 0
+        return int(inlier_mask(corr_source[rest], corr_target[rest], rival,
+                               threshold_m=threshold).sum())
 
     def _describe(self, points, centers, rng, timings) -> np.ndarray:
         vg, pc = self.config.voxel_grid, self.config.patches
@@ -286,20 +411,18 @@ class Registrar:
             return np.eye(4), 'pose estimation produced a non-finite transform'
         return T, ''
 
-    def _refine(self, source_pts, target_pts, T, target_tree, fitness_sample,
-                rng) -> tuple[np.ndarray, float]:
-        """ICP-polished T (or T itself when ICP loses overlap) and that transform's fitness."""
+    def _refine(self, source_pts, target_pts, T, target_tree, source_sample, rng) -> np.ndarray:
+        """ICP-polished T, or T itself when ICP loses overlap (it can slide along planes)."""
         pose, acc = self.config.pose, self.config.acceptance
         refined, _, _ = refine_icp(_cap(source_pts, ICP_MAX_POINTS, rng),
                                    _cap(target_pts, ICP_MAX_POINTS, rng), T,
                                    max_correspondence_distance=pose.icp_max_correspondence_distance_m,
                                    max_iterations=pose.icp_max_iterations)
-        # ICP only polishes: keep it when it does not lose overlap (it can slide on planes).
-        before = _overlap(fitness_sample, target_tree, T, acc.overlap_threshold_m)
-        after = _overlap(fitness_sample, target_tree, refined, acc.overlap_threshold_m)
-        return (refined, after) if after >= before else (T, before)
+        before = fitness(source_sample, target_tree, T, acc.overlap_threshold_m)
+        after = fitness(source_sample, target_tree, refined, acc.overlap_threshold_m)
+        return refined if after >= before else T
 
-    def _failed(self, timings, start_total, message) -> RegistrationResult:
+    def _failed(self, timings, start_total, message, reason) -> RegistrationResult:
         timings['total'] = time.perf_counter() - start_total
         _derived_timings(timings)
         empty3 = np.zeros((0, 3), dtype=np.float32)
@@ -308,8 +431,8 @@ class Registrar:
             num_inliers=0, num_correspondences=0, correspondences=np.zeros((0, 2), np.int64),
             inlier_mask=np.zeros(0, bool), source_keypoints=empty3, target_keypoints=empty3,
             scores=np.zeros(0, np.float32), kept_mask=np.zeros(0, bool), timings=timings,
-            message=message,
-            preset=self.config.name)
+            message=message, preset=self.config.name, confidence=0.0, reason=reason,
+            transformation_before_refine=np.eye(4))
 
 
 def _preprocess(points: np.ndarray, cfg, rng) -> np.ndarray:
@@ -329,13 +452,6 @@ def _cap(points: np.ndarray, limit: int, rng) -> np.ndarray:
     if len(points) <= limit:
         return points
     return points[rng.choice(len(points), limit, replace=False)]
-
-
-def _overlap(sample, target_tree, T, threshold_m) -> float:
-    """Share of the source points `sample` (S, 3) within threshold_m of the target under T."""
-    distances, _ = target_tree.query(apply_transform(sample, T), k=1,
-                                     distance_upper_bound=threshold_m)
-    return float(np.mean(np.isfinite(distances)))
 
 
 def _derived_timings(timings: dict) -> None:

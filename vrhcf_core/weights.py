@@ -18,6 +18,8 @@ from safetensors.torch import load_file, save_file
 import torch
 from torch import nn
 
+from vrhcf_core.errors import VrhcfError
+
 __all__ = [
     'FORMAT_VERSION',
     'WeightsError',
@@ -39,7 +41,7 @@ _MAX_LISTED = 5
 _MAX_HEADER_BYTES = 100_000_000  # safetensors' own limit
 
 
-class WeightsError(ValueError):
+class WeightsError(VrhcfError):
     """A weights file is missing, unreadable, not safetensors, or does not fit the model."""
 
 

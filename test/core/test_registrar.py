@@ -77,7 +77,7 @@ def test_too_few_points_is_a_non_converged_result_not_an_exception():
     rng = np.random.default_rng(0)
     result = registrar.register(rng.uniform(-1, 1, (5, 3)), rng.uniform(-1, 1, (500, 3)))
     assert not result.converged
-    assert 'too few points' in result.message
+    assert 'too few points' in result.message and result.reason == 'too_few_points'
     np.testing.assert_array_equal(result.transformation, np.eye(4))
 
 
@@ -90,6 +90,8 @@ def test_unrelated_clouds_do_not_converge_with_strict_acceptance():
     result = Registrar(config).register(source, target)
     assert not result.converged
     assert 'correspondences' in result.message
+    assert result.reason in ('min_inliers', 'pose_failed')  # too few survive, or no pose
+    assert result.confidence < 0.5  # nothing to trust in noise, whatever the gate
 
 
 def test_network_preset_without_shipped_weights_refuses_clearly(tmp_path, monkeypatch):
@@ -102,16 +104,50 @@ def test_network_preset_without_shipped_weights_refuses_clearly(tmp_path, monkey
 
 
 def test_network_preset_runs_with_explicit_weights(tmp_path):
+    import torch
+
     from vrhcf_core.registrar import build_network
     from vrhcf_core.weights import save_weights
 
     config = RegistrationConfig.preset('fast')
+    torch.manual_seed(0)
+    model = build_network(config)
     path = tmp_path / 'random.safetensors'
-    save_weights(build_network(config), path, metadata={'note': 'random init for a shape test'})
+    save_weights(model, path, metadata={'note': 'random init for a shape test'})
+    registrar = Registrar(config, device='cpu', weights=path)
+    for name, value in model.state_dict().items():  # the given file, not the shipped weights
+        torch.testing.assert_close(registrar.extractor.model.state_dict()[name], value)
     source = kinect_office()
-    result = Registrar(config, device='cpu', weights=path).register(source, source)
+    result = registrar.register(source, source)
     assert result.source_keypoints.shape[1] == 3
-    assert result.num_correspondences > 0
+    assert np.all(np.isfinite(result.transformation))
+    assert result.evidence is not None and 0.0 <= result.confidence <= 1.0
+
+
+def test_verdict_is_the_configured_acceptance_and_set_acceptance_swaps_it():
+    rng = np.random.default_rng(7)
+    source = kinect_office()
+    target, T_gt = perturbed_copy(source, rng)
+    config = RegistrationConfig.preset('handcrafted')
+    registrar = Registrar(config.with_stage(acceptance={'min_confidence': 0.0}))
+    lenient = registrar.register(source, target)
+    assert lenient.converged and lenient.reason == '', lenient.message
+    registrar.set_acceptance(replace(registrar.acceptance, min_confidence=1.0))
+    strict = registrar.register(source, target)
+    np.testing.assert_array_equal(strict.transformation, lenient.transformation)
+    assert strict.confidence == pytest.approx(lenient.confidence)
+    assert (strict.converged, strict.reason) == (False, 'min_confidence')
+    assert 'min_confidence 1.000' in strict.message
+    registrar.set_acceptance(replace(registrar.acceptance, min_confidence=0.0, min_inliers=10**6))
+    assert registrar.register(source, target).reason == 'min_inliers'
+    with pytest.raises(TypeError, match='AcceptanceConfig'):
+        registrar.set_acceptance({'min_confidence': 0.5})
+    summary = lenient.summary()
+    assert summary['reason'] == '' and summary['confidence'] == pytest.approx(lenient.confidence)
+    assert summary['evidence']['num_inliers'] == lenient.num_inliers
+    re, te = errors(lenient, T_gt)
+    assert re < 5.0 and te < 0.1
+    assert lenient.transformation_before_refine.shape == (4, 4)
 
 
 def test_presets_exist_and_paper_uses_authors_sizes():

@@ -42,7 +42,7 @@ def _build_parser() -> argparse.ArgumentParser:
     reg.add_argument('--plot', default=None, help='write a PNG of the alignment here')
     reg.add_argument('--gt', default=None, help='ground-truth 4x4 T_target_source text file')
 
-    for name in ('simulate', 'eval', 'bench', 'train'):
+    for name in ('simulate', 'eval', 'bench', 'train', 'fit-confidence'):
         module = _SUBCOMMANDS.get(name)
         if module is not None:
             __import__(module, fromlist=['add_arguments']).add_arguments(
@@ -55,6 +55,7 @@ _HELP = {
     'eval': 'evaluate a method on a dataset (3DCSR, 3DMatch, pair list, bag)',
     'bench': 'the fixed benchmark suite: presets, baselines and ablations side by side',
     'train': 'train the 3DCCN descriptor and write safetensors weights',
+    'fit-confidence': 'fit the calibrated confidence model of a preset (reliability report)',
 }
 # Subcommands living in their own modules (each exposes add_arguments(parser) and run(args)).
 _SUBCOMMANDS: dict[str, str] = {
@@ -62,6 +63,7 @@ _SUBCOMMANDS: dict[str, str] = {
     'train': 'vrhcf_core.cli.train',
     'bench': 'vrhcf_core.cli.bench',
     'simulate': 'vrhcf_core.cli.simulate',
+    'fit-confidence': 'vrhcf_core.cli.fit_confidence',
 }
 
 

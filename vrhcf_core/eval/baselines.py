@@ -1,18 +1,29 @@
 """Baseline methods behind the same interface as `Registrar`: `register(source, target)`.
 
 FPFH + RANSAC and FPFH + FGR (Open3D's pipelines.registration) and point-to-point ICP from the
-identity, so that every benchmark figure compares methods on identical pairs in one run.
+identity, so that every benchmark figure compares methods on identical pairs in one run. Their
+results are judged by the same gate as the registrar's (vrhcf_core/scoring.py), with the fast
+preset's confidence model (fitted on VRHCF results: for baselines it is a reference, not a
+calibration).
 """
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from vrhcf_core.config import AcceptanceConfig
 from vrhcf_core.preprocess import sanitize_points
-from vrhcf_core.registrar import RegistrationResult
-from vrhcf_core.transforms import apply_transform
+from vrhcf_core.registrar import FITNESS_SAMPLE, RegistrationResult
+from vrhcf_core.scoring import (
+    compute_evidence,
+    confidence_model_path,
+    inlier_mask,
+    judge,
+    load_confidence_model,
+)
 
 __all__ = ['FpfhFgr', 'FpfhRansac', 'IcpFromIdentity', 'make_method']
 
@@ -141,25 +152,44 @@ def _corr_points(source_down, target_down, correspondence_set):
 
 
 def _result(source, target, T, corr, timings, name, threshold_m) -> RegistrationResult:
+    """A baseline's pose judged like the registrar's: the same evidence, model and gate."""
     corr_source, corr_target = corr  # (C, 3) each
     count = len(corr_source)
-    residuals = np.linalg.norm(apply_transform(corr_source, T) - corr_target, axis=1)
-    inlier_mask = residuals < threshold_m
-    num_inliers = int(inlier_mask.sum())
-    tree = cKDTree(target)
-    sample = source if len(source) <= 5000 else source[
-        np.random.default_rng(0).choice(len(source), 5000, replace=False)]
-    distances, _ = tree.query(apply_transform(sample, T), distance_upper_bound=threshold_m)
+    T = np.asarray(T, dtype=np.float64)
+    rng = np.random.default_rng(0)
+    acceptance = AcceptanceConfig()
+    source_sample = _cap(source, FITNESS_SAMPLE, rng)  # (<= FITNESS_SAMPLE, 3)
+    target_sample = _cap(target, FITNESS_SAMPLE, rng)
+    evidence = compute_evidence(
+        T, corr_source, corr_target, source_keypoints=corr_source, target_keypoints=corr_target,
+        source_sample=source_sample, target_sample=target_sample, target_tree=cKDTree(target),
+        inlier_threshold_m=threshold_m, overlap_threshold_m=acceptance.overlap_threshold_m,
+        second_inliers=0, rng=rng)
+    model = _confidence_model()
+    confidence = model.predict(evidence.features()) if model is not None else 0.0
+    verdict = judge(num_inliers=evidence.num_inliers, num_correspondences=count,
+                    confidence=confidence, acceptance=acceptance)
     return RegistrationResult(
-        transformation=np.asarray(T, dtype=np.float64), converged=num_inliers >= 3,
-        fitness=float(np.mean(np.isfinite(distances))),
-        inlier_rmse=float(np.sqrt(np.mean(residuals[inlier_mask] ** 2))) if num_inliers
-        else float('inf'),
-        num_inliers=num_inliers, num_correspondences=count,
+        transformation=T, converged=verdict.accepted, fitness=evidence.fitness,
+        inlier_rmse=evidence.inlier_rmse_m, num_inliers=evidence.num_inliers,
+        num_correspondences=count,
         correspondences=np.stack([np.arange(count), np.arange(count)], axis=1),
-        inlier_mask=inlier_mask, source_keypoints=corr_source, target_keypoints=corr_target,
+        inlier_mask=inlier_mask(corr_source, corr_target, T, threshold_m=threshold_m),
+        source_keypoints=corr_source, target_keypoints=corr_target,
         scores=np.ones(count, np.float32), kept_mask=np.ones(count, bool), timings=timings,
-        message='' if num_inliers >= 3 else 'fewer than 3 inlier correspondences', preset=name)
+        message=verdict.message, preset=name, confidence=confidence, reason=verdict.reason,
+        transformation_before_refine=T, evidence=evidence)
+
+
+def _cap(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
+    return points if len(points) <= limit else points[rng.choice(len(points), limit,
+                                                                 replace=False)]
+
+
+@functools.lru_cache(maxsize=1)
+def _confidence_model():
+    path = confidence_model_path('fast')
+    return load_confidence_model(path) if path.is_file() else None
 
 
 BASELINES = {'fpfh-ransac': FpfhRansac, 'fpfh-fgr': FpfhFgr, 'icp': IcpFromIdentity}
