@@ -1,7 +1,14 @@
-"""Per-stage timings and peak memory of the pipeline on a ~20k/20k-point indoor pair.
+"""Profile of the pipeline: per stage, per cloud side, cold vs warm, and peak memory.
 
     .venv/bin/python benchmarks/bench_pipeline.py --preset fast --repeats 5
     .venv/bin/python benchmarks/bench_pipeline.py --preset paper --repeats 1 --weights W
+
+`cold` is the first registration of a fresh process (lazy library initialisation included),
+`warm` the median of `--repeats` later ones. `per_side` splits the per-cloud half
+(`Registrar.describe`: preprocess, keypoints, patches, LRF, voxels, descriptors) by side, and
+`pair` is what remains for a pair whose two clouds were described before (`register_features`:
+matching, filtering, pose, ICP, scoring) — the cost of a pair when a node caches each cloud's
+features on arrival.
 
 The pair is a simulated kinect-kinect pair (two depth-camera views of one room), voxelized so
 that each cloud has about `--points` points, as the `fast` preset's goal states (median total
@@ -63,19 +70,30 @@ def main() -> int:
     source, target, T_gt = make_cloud_pair(args.points, args.seed)
     start = time.perf_counter()
     registrar = Registrar(config, device=args.device, weights=weights)
-    registrar.warmup()
     ready_s = time.perf_counter() - start
-    runs = []
+    cold = registrar.register(source, target).timings
+    runs, sides, pair_s = [], {'source': [], 'target': []}, []
     for _ in range(args.repeats):
         result = registrar.register(source, target)
         runs.append(result.timings)
+        described = {}
+        for side, cloud in (('source', source), ('target', target)):
+            start = time.perf_counter()
+            described[side] = registrar.describe(cloud, side=side)
+            sides[side].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        registrar.register_features(described['source'], described['target'],
+                                    start_time=start)
+        pair_s.append(time.perf_counter() - start)
     T = result.transformation
     stages = sorted({k for run in runs for k in run})
     median = {k: statistics.median(run.get(k, 0.0) for run in runs) for k in stages}
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     report = {
         'preset': args.preset, 'points': [len(source), len(target)], 'repeats': args.repeats,
-        'threads': args.threads, 'ready_s': ready_s, 'median_s': median, 'peak_rss_mb': peak_mb,
+        'threads': args.threads, 'ready_s': ready_s, 'cold_s': cold, 'median_s': median,
+        'per_side_s': {side: statistics.median(v) for side, v in sides.items()},
+        'pair_s': statistics.median(pair_s), 'peak_rss_mb': peak_mb,
         'keypoints': [len(result.source_keypoints), len(result.target_keypoints)],
         'rre_deg': rotation_error_deg(T[:3, :3], T_gt[:3, :3]),
         'rte_m': translation_error_m(T[:3, 3], T_gt[:3, 3]),
@@ -83,8 +101,13 @@ def main() -> int:
     }
     print(f'{args.preset}: {len(source)}/{len(target)} points, keypoints '
           f'{report["keypoints"]}, peak RSS {peak_mb:.0f} MB', file=sys.stderr)
+    print(f'  {"stage":14s} {"cold ms":>9s} {"warm ms":>9s}', file=sys.stderr)
     for key in stages:
-        print(f'  {key:14s} {1000 * median[key]:8.1f} ms', file=sys.stderr)
+        print(f'  {key:14s} {1000 * cold.get(key, 0.0):9.1f} {1000 * median[key]:9.1f}',
+              file=sys.stderr)
+    for side, value in report['per_side_s'].items():
+        print(f'  describe {side:6s}       {1000 * value:9.1f}', file=sys.stderr)
+    print(f'  pair (cached clouds)  {1000 * report["pair_s"]:9.1f}', file=sys.stderr)
     print(json.dumps(report, indent=2))
     return 0
 
