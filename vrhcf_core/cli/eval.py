@@ -1,9 +1,11 @@
-"""`vrhcf eval`: score methods on a dataset (3DCSR, 3DMatch, pair list, bag)."""
+"""`vrhcf eval`: score methods on a dataset (3DCSR, 3DMatch, pair list, bag, real scans)."""
 from __future__ import annotations
 
 import sys
 
 from vrhcf_core.eval.evaluation import evaluate_method, write_report
+from vrhcf_core.eval.scans import DEFAULT_OVERLAP, SPLITS, VARIANTS, ScanDataset
+from vrhcf_core.sim.overlap import check_overlap_range
 
 __all__ = ['add_arguments', 'load_dataset', 'run']
 
@@ -11,9 +13,19 @@ __all__ = ['add_arguments', 'load_dataset', 'run']
 def add_arguments(parser) -> None:
     """`vrhcf eval` options."""
     parser.add_argument('--dataset', required=True, choices=('3dcsr', '3dmatch', '3dlomatch',
-                                                             'pairs', 'bag'))
+                                                             'pairs', 'bag', 'scans'))
     parser.add_argument('--root', required=True,
-                        help='dataset folder, pair-list CSV or bag (folder or file)')
+                        help='dataset folder, pair-list CSV or bag (folder or file); scans: '
+                             'a folder of real scans (.npy/.pcd/.ply, two levels down)')
+    parser.add_argument('--split', default='heldout', choices=SPLITS,
+                        help='scans: which scans (held-out ones by default; see '
+                             'vrhcf_core/eval/scans.py)')
+    parser.add_argument('--variants', default=','.join(VARIANTS),
+                        help=f'scans: comma-separated subset of {",".join(VARIANTS)}')
+    parser.add_argument('--pairs-per-scan', type=int, default=2,
+                        help='scans: pairs per (scan, variant)')
+    parser.add_argument('--scan-overlap', type=float, nargs=2, default=DEFAULT_OVERLAP,
+                        metavar=('MIN', 'MAX'), help='scans: overlap range of the crops')
     parser.add_argument('--method', action='append', default=None,
                         help='vrhcf[:preset] | fpfh-ransac | fpfh-fgr | icp (repeatable; '
                              'default vrhcf)')
@@ -41,6 +53,15 @@ def load_dataset(args) -> list:
         pairs = list(datasets.ThreeDMatchDataset(args.root, benchmark=benchmark))
     elif args.dataset == 'pairs':
         pairs = list(datasets.PairListDataset(args.root))
+    elif args.dataset == 'scans':
+        variants = [v.strip() for v in args.variants.split(',') if v.strip()]
+        check_overlap_range(args.scan_overlap, '--scan-overlap')
+        try:
+            pairs = list(ScanDataset(args.root, split=args.split, variants=variants,
+                                     pairs_per_scan=args.pairs_per_scan, seed=args.seed,
+                                     overlap=tuple(args.scan_overlap)))
+        except datasets.DatasetError as exc:
+            raise ValueError(f'--root/--variants: {exc}') from exc
     else:
         from vrhcf_core.eval.bag_dataset import BagPairDataset
 

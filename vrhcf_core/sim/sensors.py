@@ -344,6 +344,74 @@ class SpinningLidar:
                          part_index=hits.part_index[valid], T_world_lidar=T.copy())
 
 
+    def rescan_points(self, points: np.ndarray, T_world_lidar: np.ndarray,
+                      rng: np.random.Generator | int | None = None, *,
+                      surfel_radius_m: float = 0.02) -> LidarScan:
+        """Re-scan a point cloud (N, 3, world frame) as this LiDAR at `T_world_lidar` would.
+
+        Each point stands for a disc of `surfel_radius_m` facing the sensor (a surface from the
+        points); every beam of the firing pattern returns the nearest disc it passes through
+        (first hit, so surfaces behind others are occluded), at that point's range plus the
+        beam's range noise, exactly on the beam. Range limits, the random dropout and the
+        firing order are those of `capture`; grazing dropout needs normals and is not applied.
+        part_index is the index of the returning point in `points`.
+        """
+        rng = _as_generator(rng)
+        if surfel_radius_m <= 0.0:
+            raise ValueError(f'surfel_radius_m must be > 0, got {surfel_radius_m}')
+        T = np.asarray(T_world_lidar, dtype=np.float64)
+        local = (np.asarray(points, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]  # (N, 3)
+        distance = np.linalg.norm(local, axis=1)
+        ok = (distance >= max(self.min_range_m, 1e-6)) & (distance <= self.max_range_m)
+        index = np.flatnonzero(ok)
+        local, distance = local[index], distance[index]
+        azimuth = np.mod(np.arctan2(local[:, 1], local[:, 0]), 2.0 * np.pi)
+        elevation = np.arcsin(np.clip(local[:, 2] / distance, -1.0, 1.0))
+        half_angle = np.arctan2(surfel_radius_m, distance)  # (V,) angular radius of the disc
+        rings = np.radians(self.ring_elevations_deg)
+        # every ring whose cone passes through the point's disc: one row per (point, ring)
+        low = np.searchsorted(rings, elevation - half_angle, side='left')
+        high = np.searchsorted(rings, elevation + half_angle, side='right')
+        count = np.maximum(high - low, 0)
+        row = np.repeat(np.arange(len(index)), count)
+        ring = low[row] + np.arange(len(row)) - np.repeat(np.cumsum(count) - count, count)
+        index, distance, azimuth = index[row], distance[row], azimuth[row]
+        half_angle, d_el = half_angle[row], np.abs(rings[ring] - elevation[row])
+        # the disc's azimuth half-width on that ring's cone
+        half_az = np.sqrt(np.maximum(half_angle ** 2 - d_el ** 2, 0.0)) / np.maximum(
+            np.cos(rings[ring]), 1e-3)
+        num_az = self.num_azimuths
+        step = 2.0 * np.pi / num_az
+        first = np.ceil((azimuth - half_az) / step).astype(np.int64)
+        last = np.floor((azimuth + half_az) / step).astype(np.int64)
+        count = np.maximum(last - first + 1, 0)
+        owner = np.repeat(np.arange(len(index)), count)  # (B,) one row per beam crossed
+        offset = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
+        beam_az = np.mod(first[owner] + offset, num_az)
+        beam = beam_az * self.num_rings + ring[owner]  # firing order: azimuth-major
+        order = np.lexsort((distance[owner], beam))
+        beam, owner = beam[order], owner[order]
+        keep = np.ones(len(beam), dtype=bool)
+        keep[1:] = beam[1:] != beam[:-1]  # the nearest disc per beam
+        beam, owner = beam[keep], owner[keep]
+        beam_ring = (beam % self.num_rings).astype(np.uint16)
+        az = (beam // self.num_rings) * step
+        el = rings[beam_ring]
+        dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+        value = distance[owner]
+        valid = np.ones(len(beam), dtype=bool)
+        if self.noise:
+            value = value + rng.standard_normal(len(value)) * self.range_noise_m
+            valid &= rng.random(len(value)) >= self.random_dropout
+        valid &= (value >= self.min_range_m) & (value <= self.max_range_m)
+        time_offset = (beam // self.num_rings) / (num_az * self.rotation_rate_hz)
+        return LidarScan(points=(dirs[valid] * value[valid, None]).astype(np.float32),
+                         intensity=np.zeros(int(valid.sum()), dtype=np.float32),
+                         ring=beam_ring[valid], time_offset_s=time_offset[valid].astype(
+                             np.float32), part_index=index[owner[valid]].astype(np.int32),
+                         T_world_lidar=T.copy())
+
+
 # ---- SfM-like reconstruction -----------------------------------------------------------------
 @dataclass(eq=False)
 class SfmCloud:
