@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+from synthetic_scans import synthetic_room
 
 from vrhcf_core.cli import main
 from vrhcf_core.eval.datasets import DatasetError
@@ -27,33 +28,9 @@ SHARED_DATA = Path(os.environ.get('VRHCF_REAL_SCANS',
                                   Path(__file__).resolve().parents[3] / 'shared' / 'data'))
 
 
-def _synthetic_room(rng, spacing_m=0.02):
-    """(N, 3) points on a 4 x 3 x 2.5 m room shell with two boxes and a pillar inside."""
-    def plane(origin, u, v, size_u, size_v):
-        a, b = np.meshgrid(np.arange(0, size_u, spacing_m), np.arange(0, size_v, spacing_m))
-        return origin + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
-
-    ex, ey, ez = np.eye(3)
-    parts = [plane(np.zeros(3), ex, ey, 4.0, 3.0), plane(np.zeros(3), ex, ez, 4.0, 2.5),
-             plane(np.zeros(3), ey, ez, 3.0, 2.5), plane(np.array([4.0, 0, 0]), ey, ez, 3.0,
-                                                          2.5)]
-    for corner, size in (((1.0, 1.0, 0.0), (0.6, 0.4, 0.8)), ((2.5, 2.0, 0.0), (0.5, 0.7, 1.2))):
-        c, (sx, sy, sz) = np.array(corner), size
-        parts += [plane(c, ex, ez, sx, sz), plane(c, ey, ez, sy, sz),
-                  plane(c + sz * ez, ex, ey, sx, sy), plane(c + sy * ey, ex, ez, sx, sz),
-                  plane(c + sx * ex, ey, ez, sy, sz)]
-    angle = np.arange(0, 2 * np.pi, spacing_m / 0.15)
-    height = np.arange(0, 2.5, spacing_m)
-    a, h = np.meshgrid(angle, height)
-    parts.append(np.c_[3.2 + 0.15 * np.cos(a.ravel()), 0.8 + 0.15 * np.sin(a.ravel()),
-                       h.ravel()])
-    points = np.concatenate(parts)
-    return points + rng.normal(0.0, 0.002, points.shape)
-
-
 @pytest.fixture(scope='module')
 def room():
-    return _synthetic_room(np.random.default_rng(0))
+    return synthetic_room(np.random.default_rng(0))
 
 
 @pytest.mark.parametrize('variant', ['density', 'sfm', 'lidar'])

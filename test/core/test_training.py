@@ -119,3 +119,78 @@ def test_parallel_mining_matches_serial_mining(tmp_path):
     np.testing.assert_array_equal(cached.source, serial.source)
     other_seed = mine_simulated(range(1000, 1003), config, workers=1, **{**kwargs, 'seed': 4})
     assert not np.array_equal(other_seed.source[:24], serial.source[:24])
+
+
+def test_partial_overlap_share_spreads_over_scenarios_and_difficulties():
+    from vrhcf_core.training.mining import _scenario_of, partial_overlap_of
+
+    scenarios = ('kinect-lidar', 'kinect-sfm')
+    chosen = [i for i in range(40) if partial_overlap_of(i, len(scenarios), 0.5)]
+    assert len(chosen) == 20
+    kinds = {_scenario_of(i, scenarios) for i in chosen}
+    assert len(kinds) == 4  # both scenarios, easy and hard
+    assert not any(partial_overlap_of(i, 2, 0.0) for i in range(40))
+    assert all(partial_overlap_of(i, 2, 1.0) for i in range(40))
+
+
+def test_mine_scans_mines_training_scans_and_refuses_held_out_ones(tmp_path):
+    from synthetic_scans import synthetic_room
+
+    from vrhcf_core.eval.scans import HELDOUT_SCANS
+    from vrhcf_core.training.mining import mine_scans
+
+    room = synthetic_room(np.random.default_rng(1)).astype(np.float32)
+    np.save(tmp_path / 'my_scan.npy', room)
+    config = RegistrationConfig.preset('fast')
+    kwargs = dict(variants=('density', 'lidar'), pairs_per_scan=1, overlap=(0.2, 0.7),
+                  num_keypoints=16, seed=0, augment=True, group_offset=100, progress=False)
+    mined = mine_scans([tmp_path / 'my_scan.npy'], config, **kwargs)
+    assert set(np.unique(mined.group)) == {100, 101} and len(mined) > 16
+    again = mine_scans([tmp_path / 'my_scan.npy'], config, **kwargs)
+    np.testing.assert_array_equal(mined.source, again.source)
+    held = tmp_path / f'{sorted(HELDOUT_SCANS)[0]}.npy'
+    np.save(held, room)
+    with pytest.raises(ValueError, match='held out'):
+        mine_scans([held], config, **kwargs)
+
+
+def test_train_cli_mixes_real_scans_and_adapts_with_resume(tmp_path, capsys):
+    """Smoke: 2 simulated partial-overlap rooms + 1 synthetic 'real' scan (the held-out one
+    beside it is never read); then --resume of the finished weights adapts them."""
+    import json
+
+    from synthetic_scans import synthetic_room
+
+    from vrhcf_core.cli import main
+    from vrhcf_core.eval.scans import HELDOUT_SCANS
+    from vrhcf_core.registrar import build_network
+    from vrhcf_core.weights import load_weights
+
+    scans = tmp_path / 'scans'
+    scans.mkdir()
+    room = synthetic_room(np.random.default_rng(2)).astype(np.float32)
+    np.save(scans / 'my_scan.npy', room)
+    held = sorted(HELDOUT_SCANS)[0]
+    np.save(scans / f'{held}.npy', room[::2])
+    common = ['train', '--preset', 'fast', '--epochs', '1', '--batch-size', '16',
+              '--train-pairs', '2', '--val-pairs', '1', '--keypoints', '24',
+              '--max-steps-per-epoch', '2', '--device', 'cpu', '--data', str(tmp_path / 'cache'),
+              '--sim-partial-share', '1.0', '--real', str(scans), '--real-variants',
+              'density,sfm', '--real-pairs-per-scan', '1']
+    assert main([*common, '--output', str(tmp_path / 'w.safetensors')]) == 0
+    network = build_network(RegistrationConfig.preset('fast'))
+    meta = load_weights(network, tmp_path / 'w.safetensors')
+    assert meta['real_scans'] == 'my_scan'  # the held-out scan is not in the training data
+    assert meta['real_variants'] == 'density,sfm' and meta['sim_partial_share'] == '1.0'
+    assert int(meta['real_patches']) > 0 and int(meta['sim_patches']) > 0
+    cached = sorted(p.name for p in (tmp_path / 'cache').iterdir())
+    assert any(n.startswith('real_train_') for n in cached)
+    assert any(n.startswith('train_') and '_p' in n for n in cached)
+    capsys.readouterr()
+    # adaptation: the finished 1-epoch weights, 1 more epoch on the same mix
+    assert main([*common, '--resume', str(tmp_path / 'w.safetensors'), '--output',
+                 str(tmp_path / 'adapted.safetensors')]) == 0
+    summary = json.loads((tmp_path / 'adapted.json').read_text())
+    assert [row['epoch'] for row in summary['history']] == [1]
+    adapted = load_weights(network, tmp_path / 'adapted.safetensors')
+    assert adapted['resumed_from'] == 'w.safetensors'

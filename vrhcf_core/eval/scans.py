@@ -47,7 +47,8 @@ from vrhcf_core.sim.sensors import SpinningLidar
 from vrhcf_core.transforms import apply_transform, inverse_transform, random_transform
 
 __all__ = ['DEFAULT_OVERLAP', 'HELDOUT_SCANS', 'SCAN_SUFFIXES', 'SPLITS', 'TRAIN_SCANS',
-           'VARIANTS', 'ScanDataset', 'ScanPair', 'find_scans', 'make_scan_pair', 'scan_split']
+           'VARIANTS', 'ScanDataset', 'ScanPair', 'find_scans', 'load_scan', 'make_scan_pair',
+           'scan_split']
 
 VARIANTS = ('density', 'sfm', 'lidar')
 SPLITS = ('train', 'heldout', 'all')
@@ -119,7 +120,8 @@ def _pair_rng(name: str, variant: str, index: int, seed: int) -> np.random.Gener
         [key, VARIANTS.index(variant), int(index), int(seed), 0x5CA7]))
 
 
-def _load_scan(path: Path) -> np.ndarray:
+def load_scan(path: Path) -> np.ndarray:
+    """(N, 3) float64 scan on the BASE_VOXEL_M grid, at most MAX_SCAN_POINTS (fixed draw)."""
     points = read_point_cloud(path).astype(np.float64)
     points = voxel_downsample(points, BASE_VOXEL_M).astype(np.float64)
     if len(points) > MAX_SCAN_POINTS:  # fixed seed: the base cloud of a scan never varies
@@ -316,7 +318,7 @@ class _LazyScanPair:
         self._T: np.ndarray | None = None
 
     def build(self) -> ScanPair:
-        pair = make_scan_pair(_load_scan(self.path), name=self.path.stem, variant=self.variant,
+        pair = make_scan_pair(load_scan(self.path), name=self.path.stem, variant=self.variant,
                               index=self.index, seed=self.seed, overlap=self.overlap)
         self._T, self.meta = pair.T_target_source, pair.meta
         return pair

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 from dataclasses import dataclass
+import hashlib
 import json
 import logging
 from pathlib import Path
@@ -22,14 +23,15 @@ import numpy as np
 
 from vrhcf_core.config import RegistrationConfig
 from vrhcf_core.descriptors import resolve_device
+from vrhcf_core.eval.scans import find_scans
 from vrhcf_core.training.loss import (
     describe_grids,
     evaluate_patch_matching,
     hardest_contrastive_loss,
 )
-from vrhcf_core.training.mining import MinedPatches, mine_simulated
+from vrhcf_core.training.mining import MinedPatches, mine_scans, mine_simulated
 
-__all__ = ['TrainOptions', 'train']
+__all__ = ['TrainOptions', 'data_description', 'train']
 
 LOGGER = logging.getLogger(__name__)
 
@@ -56,26 +58,116 @@ class TrainOptions:
     workers: int = 1  # processes that simulate and mine the training pairs
     normalization: Optional[str] = None  # override voxel_grid.normalization ('msn' | 'sphere')
     pooling: Optional[str] = None  # override network.pooling ('lat_lon' | 'longitude')
+    # simulated pairs drawn with partial overlap (make_pair(..., overlap=sim_partial_overlap))
+    sim_partial_share: float = 0.5
+    sim_partial_overlap: tuple[float, float] = (0.1, 0.6)
+    # real-scan-derived pairs (vrhcf_core.eval.scans, training split only) mixed in
+    real_root: Optional[Path] = None
+    real_variants: tuple[str, ...] = ('density', 'sfm', 'lidar')
+    real_pairs_per_scan: int = 8  # per (scan, variant), training
+    real_val_pairs_per_scan: int = 1  # per (scan, variant), validation (other pair indices)
+    real_overlap: tuple[float, float] = (0.1, 0.7)
 
 
-def _simulated_datasets(opts: TrainOptions, config: RegistrationConfig):
-    # Training and validation scenes come from disjoint seed ranges (held-out scenes).
+def _file_digest(path: Path) -> str:
+    digest = hashlib.sha1()
+    with open(path, 'rb') as handle:
+        for block in iter(lambda: handle.read(1 << 20), b''):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _data_key(fields: dict) -> str:
+    """Short digest of everything that changes a mined set (part of its cache file name)."""
+    text = json.dumps(fields, sort_keys=True, default=str)
+    return hashlib.sha1(text.encode('utf-8')).hexdigest()[:12]
+
+
+def _real_scans(opts: TrainOptions) -> list[Path]:
+    if opts.real_root is None:
+        return []
+    scans = find_scans(opts.real_root, split='train')
+    held = [p.stem for p in find_scans(opts.real_root, split='heldout')]
+    if held:
+        LOGGER.info('real scans held out for evaluation, not trained on: %s', ', '.join(held))
+    if not scans:
+        raise ValueError(f'--real: no training-split scans (.npy/.pcd/.ply) under '
+                         f'{opts.real_root}')
+    return scans
+
+
+def data_description(opts: TrainOptions) -> dict:
+    """What the training data is made of (weights metadata; no machine paths)."""
+    scans = _real_scans(opts)
+    return {'sim_train_pairs': opts.train_pairs, 'sim_val_pairs': opts.val_pairs,
+            'sim_scenarios': ','.join(opts.scenarios),
+            'sim_partial_share': opts.sim_partial_share,
+            'sim_partial_overlap': list(opts.sim_partial_overlap),
+            'real_scans': ','.join(p.stem for p in scans),
+            'real_variants': ','.join(opts.real_variants) if scans else '',
+            'real_pairs_per_scan': opts.real_pairs_per_scan if scans else 0,
+            'real_val_pairs_per_scan': opts.real_val_pairs_per_scan if scans else 0,
+            'real_overlap': list(opts.real_overlap) if scans else []}
+
+
+def _training_data(opts: TrainOptions, config: RegistrationConfig):
+    """(train, validation) MinedPatches: simulated rooms, plus the real scans' training split.
+
+    Training and validation rooms come from disjoint seed ranges; real validation pairs are
+    other pair indices of the training-split scans (held-out scans are never read). Each mined
+    set is cached under a name holding a digest of everything that changes it.
+    """
     train_seeds = range(1000 + opts.seed * 100_000, 1000 + opts.seed * 100_000 + opts.train_pairs)
     val_seeds = range(900_000 + opts.seed * 1000, 900_000 + opts.seed * 1000 + opts.val_pairs)
     cache = Path(opts.data_dir) if opts.data_dir else None
     vg = config.voxel_grid
-    norm = '_msnc' if vg.normalization == 'msn' else f'_{vg.normalization}'  # msnc: from centre
+    norm = '' if vg.normalization == 'msn' else f'_{vg.normalization}'
+    grid = {'preset': config.name, 'grid': [vg.num_radial, vg.num_latitude, vg.num_longitude],
+            'normalization': vg.normalization, 'soft': vg.soft,
+            'radius_m': config.patches.radius_m, 'num_points': config.patches.num_points,
+            'keypoints': opts.keypoints_per_pair, 'seed': opts.seed}
     tag = (f'{config.name}_{vg.num_radial}x{vg.num_latitude}x{vg.num_longitude}{norm}'
            f'_k{opts.keypoints_per_pair}_s{opts.seed}_v2')
+    if opts.sim_partial_share > 0.0:  # share 0 keeps the earlier cache names valid
+        partial = {'share': opts.sim_partial_share, 'range': list(opts.sim_partial_overlap)}
+        tag += f'_p{_data_key({**grid, **partial})}'
+
+    def name(kind: str, count: int) -> Optional[Path]:
+        return cache / f'{kind}_{tag}_n{count}.npz' if cache else None
+
     common = dict(scenarios=opts.scenarios, num_keypoints=opts.keypoints_per_pair,
-                  workers=opts.workers, progress=opts.progress)
+                  workers=opts.workers, progress=opts.progress,
+                  partial_share=opts.sim_partial_share,
+                  partial_overlap=opts.sim_partial_overlap)
     train = mine_simulated(train_seeds, config, seed=opts.seed, augment=True,
-                           cache=cache / f'train_{tag}_n{opts.train_pairs}.npz' if cache else None,
-                           **common)
+                           cache=name('train', opts.train_pairs), **common)
     val = mine_simulated(val_seeds, config, seed=opts.seed + 1, augment=False,
-                         cache=cache / f'val_{tag}_n{opts.val_pairs}.npz' if cache else None,
-                         **common)
-    return train, val
+                         cache=name('val', opts.val_pairs), **common)
+    scans = _real_scans(opts)
+    if not scans:
+        return train, val
+    real_key = _data_key({**grid, 'scans': {p.stem: _file_digest(p) for p in scans},
+                          'variants': list(opts.real_variants),
+                          'pairs': opts.real_pairs_per_scan,
+                          'val_pairs': opts.real_val_pairs_per_scan,
+                          'overlap': list(opts.real_overlap), 'version': 1})
+    real = dict(variants=opts.real_variants, overlap=opts.real_overlap,
+                num_keypoints=opts.keypoints_per_pair, workers=opts.workers,
+                progress=opts.progress)
+    real_train = mine_scans(scans, config, pairs_per_scan=opts.real_pairs_per_scan,
+                            seed=opts.seed, augment=True, first_index=0,
+                            group_offset=opts.train_pairs,
+                            cache=cache / f'real_train_{real_key}.npz' if cache else None,
+                            **real)
+    real_val = mine_scans(scans, config, pairs_per_scan=opts.real_val_pairs_per_scan,
+                          seed=opts.seed + 1, augment=False,
+                          first_index=opts.real_pairs_per_scan,
+                          group_offset=opts.val_pairs,
+                          cache=cache / f'real_val_{real_key}.npz' if cache else None, **real)
+    LOGGER.info('patches: simulated %d + real %d (training), %d + %d (validation)',
+                len(train), len(real_train), len(val), len(real_val))
+    return (MinedPatches.concatenate([train, real_train]),
+            MinedPatches.concatenate([val, real_val]))
 
 
 def train(opts: TrainOptions, *, data: Optional[tuple[MinedPatches, MinedPatches]] = None) -> dict:
@@ -97,15 +189,23 @@ def train(opts: TrainOptions, *, data: Optional[tuple[MinedPatches, MinedPatches
     device = resolve_device(opts.device)
     torch.manual_seed(opts.seed)
     start_time = time.perf_counter()
-    train_set, val_set = data if data is not None else _simulated_datasets(opts, config)
+    train_set, val_set = data if data is not None else _training_data(opts, config)
     LOGGER.info('training patches %d, validation patches %d', len(train_set), len(val_set))
 
+    description = data_description(opts)
+    # groups of real-scan pairs follow the simulated ones (mine_scans' group_offset)
+    first_real_group = (opts.train_pairs if description['real_scans']
+                        else int(train_set.group.max()) + 1)
     model = build_network(config).to(device)
     first_epoch, best = 0, -1.0
     if opts.resume:
         meta = load_weights(model, opts.resume)
-        first_epoch = int(meta.get('epoch', 0))
-        best = float(meta.get('val_IR', -1.0))
+        done = int(meta.get('epoch', 0))
+        if done < opts.epochs:  # an interrupted run: continue its schedule and its best
+            first_epoch, best = done, float(meta.get('val_IR', -1.0))
+        else:  # finished weights (e.g. the shipped ones): adapt them for opts.epochs more
+            LOGGER.info('adapting %s (trained %d epochs) for %d epochs', opts.resume, done,
+                        opts.epochs)
     optimizer = torch.optim.Adam(model.parameters(), lr=opts.lr)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=opts.lr_halve_every,
                                                 gamma=0.5)
@@ -170,6 +270,10 @@ def train(opts: TrainOptions, *, data: Optional[tuple[MinedPatches, MinedPatches
                 'input_transform': config.network.input_transform,
                 'normalization': config.voxel_grid.normalization,
                 'pooling': config.network.pooling,
+                'resumed_from': Path(opts.resume).name if opts.resume else '',
+                'sim_patches': int(np.sum(train_set.group < first_real_group)),
+                'real_patches': int(np.sum(train_set.group >= first_real_group)),
+                **description,
             })
             model.to(device)
     summary = {'best_val_IR': best, 'handcrafted_val': baseline, 'history': history,

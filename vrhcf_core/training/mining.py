@@ -3,25 +3,33 @@
 The paper's density-inconsistency augmentation: source and target are each voxel-downsampled with
 an independent random voxel size ~ U(0, 0.1) m, and each patch is randomly rotated before its
 local reference frame is computed. Mined grids are cached on disk so epochs do not re-simulate.
+Simulated pairs (a share of them drawn with partial overlap) and real-scan-derived pairs
+(`vrhcf_core.eval.scans`, training split only) are mined the same way.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+import functools
 import logging
+import math
 from pathlib import Path
 import sys
 from typing import Optional, Sequence
+import zlib
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from vrhcf_core.config import RegistrationConfig
 from vrhcf_core.descriptors import describe_keypoints
+from vrhcf_core.eval.scans import VARIANTS, load_scan, make_scan_pair, scan_split
 from vrhcf_core.keypoints import sample_keypoints
 from vrhcf_core.preprocess import preprocess_cloud
+from vrhcf_core.sim.overlap import check_overlap_range
 from vrhcf_core.transforms import apply_transform, random_rotation
 
-__all__ = ['MinedPatches', 'mine_pair', 'mine_patches', 'mine_simulated', 'simulated_pairs']
+__all__ = ['MinedPatches', 'mine_pair', 'mine_patches', 'mine_scans', 'mine_simulated',
+           'partial_overlap_of', 'simulated_pairs']
 
 LOGGER = logging.getLogger(__name__)
 POSITIVE_RADIUS_M = 0.05  # a source keypoint with a target point this close has a match
@@ -110,14 +118,27 @@ def _scenario_of(index: int, scenarios: Sequence[str]) -> tuple[str, str]:
     return scenarios[index % len(scenarios)], 'hard' if (index // len(scenarios)) % 2 else 'easy'
 
 
+def partial_overlap_of(index: int, num_scenarios: int, share: float) -> bool:
+    """Whether the i-th simulated training pair is drawn with partial overlap.
+
+    Whole blocks of (scenarios x easy/hard) pairs are chosen, spread evenly, so every
+    scenario and difficulty gets the same `share` (0 = none, 1 = all).
+    """
+    block = index // (2 * num_scenarios)
+    return math.floor((block + 1) * share) > math.floor(block * share)
+
+
 def _mine_simulated_one(job) -> Optional[MinedPatches]:
     """Worker: simulate pair `index` (room `pair_seed`) and mine it with its own rng."""
-    index, pair_seed, scenarios, config, num_keypoints, seed, augment = job
+    index, pair_seed, scenarios, config, num_keypoints, seed, augment, partial = job
     from vrhcf_core.sim import make_pair
 
     scenario, difficulty = _scenario_of(index, scenarios)
+    share, overlap = partial
+    overlap = overlap if partial_overlap_of(index, len(scenarios), share) else None
     try:
-        pair = make_pair(int(pair_seed), scenario=scenario, difficulty=difficulty)
+        pair = make_pair(int(pair_seed), scenario=scenario, difficulty=difficulty,
+                         overlap=overlap)
     except RuntimeError as exc:  # a room with no usable view: skip it, keep the rest
         LOGGER.warning('skipping training scene %d: %s', pair_seed, exc)
         return None
@@ -132,31 +153,93 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def mine_simulated(seeds: Sequence[int], config: RegistrationConfig, *, scenarios: Sequence[str],
-                   num_keypoints: int, seed: int, augment: bool, cache: Optional[Path] = None,
-                   workers: int = 1, progress: bool = True) -> MinedPatches:
-    """Simulate and mine one pair per room seed, in `workers` processes (cached when given).
-
-    Each pair draws from its own generator seeded by (seed, room seed), so the mined data does
-    not depend on the number of workers; `group` is the pair's index in `seeds`.
-    """
+def _run_jobs(worker, jobs: list, *, workers: int, desc: str, progress: bool) -> list:
+    """worker(job) for every job, in `workers` spawned processes when > 1, in job order."""
     from concurrent.futures import ProcessPoolExecutor
     import multiprocessing
 
     from tqdm import tqdm
 
+    bar = dict(total=len(jobs), desc=desc, disable=not progress, file=sys.stderr)
+    if workers <= 1:
+        return [worker(job) for job in tqdm(jobs, **bar)]
+    context = multiprocessing.get_context('spawn')  # no forked torch / OpenMP state
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker) as pool:
+        return list(tqdm(pool.map(worker, jobs, chunksize=4), **bar))
+
+
+def mine_simulated(seeds: Sequence[int], config: RegistrationConfig, *, scenarios: Sequence[str],
+                   num_keypoints: int, seed: int, augment: bool, cache: Optional[Path] = None,
+                   workers: int = 1, progress: bool = True, partial_share: float = 0.0,
+                   partial_overlap: tuple[float, float] = (0.1, 0.6)) -> MinedPatches:
+    """Simulate and mine one pair per room seed, in `workers` processes (cached when given).
+
+    Each pair draws from its own generator seeded by (seed, room seed), so the mined data does
+    not depend on the number of workers; `group` is the pair's index in `seeds`. A
+    `partial_share` of the pairs (`partial_overlap_of`) is drawn with
+    `make_pair(..., overlap=partial_overlap)`; the others are the default (bench-like) pairs.
+    """
+    if not 0.0 <= partial_share <= 1.0:
+        raise ValueError(f'partial_share must be in [0, 1], got {partial_share}')
+    partial_overlap = check_overlap_range(partial_overlap, 'partial_overlap')
     if cache is not None and Path(cache).is_file():
         LOGGER.info('using cached patches %s', cache)
         return MinedPatches.load(Path(cache))
-    jobs = [(i, s, tuple(scenarios), config, num_keypoints, seed, augment)
-            for i, s in enumerate(seeds)]
-    bar = dict(total=len(jobs), desc='mining patches', disable=not progress, file=sys.stderr)
-    if workers <= 1:
-        parts = [_mine_simulated_one(job) for job in tqdm(jobs, **bar)]
-    else:
-        context = multiprocessing.get_context('spawn')  # no forked torch / OpenMP state
-        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker) as pool:
-            parts = list(tqdm(pool.map(_mine_simulated_one, jobs, chunksize=4), **bar))
+    jobs = [(i, s, tuple(scenarios), config, num_keypoints, seed, augment,
+             (float(partial_share), partial_overlap)) for i, s in enumerate(seeds)]
+    parts = _run_jobs(_mine_simulated_one, jobs, workers=workers, desc='mining simulated pairs',
+                      progress=progress)
+    return _collect(parts, cache)
+
+
+@functools.lru_cache(maxsize=4)
+def _scan_points(path: str) -> np.ndarray:
+    return load_scan(Path(path))
+
+
+def _mine_scan_one(job) -> Optional[MinedPatches]:
+    """Worker: build scan pair (path, variant, index) and mine it with its own rng."""
+    group, path, variant, index, overlap, config, num_keypoints, seed, augment = job
+    name = Path(path).stem
+    if scan_split(name) != 'train':  # never mine a held-out scan, whatever the caller passed
+        raise ValueError(f'{path}: scan {name!r} is held out for evaluation; not mined')
+    try:
+        pair = make_scan_pair(_scan_points(path), name=name, variant=variant, index=index,
+                              seed=seed, overlap=overlap)
+    except RuntimeError as exc:  # e.g. an SfM-like variant of a sparse street scan
+        LOGGER.warning('skipping scan pair %s/%s/%d: %s', name, variant, index, exc)
+        return None
+    rng = np.random.default_rng((int(seed), zlib.crc32(name.encode('utf-8')),
+                                 VARIANTS.index(variant), int(index)))
+    return mine_pair(pair.source, pair.target, pair.T_target_source, config,
+                     num_keypoints=num_keypoints, rng=rng, augment=augment, group=group)
+
+
+def mine_scans(scans: Sequence[Path], config: RegistrationConfig, *, variants: Sequence[str],
+               pairs_per_scan: int, overlap: tuple[float, float], num_keypoints: int,
+               seed: int, augment: bool, first_index: int = 0, group_offset: int = 0,
+               cache: Optional[Path] = None, workers: int = 1,
+               progress: bool = True) -> MinedPatches:
+    """Mine `pairs_per_scan` real-scan-derived pairs per (scan, variant) (`make_scan_pair`
+    indices first_index, first_index + 1, ...); only 'train'-split scans are accepted.
+
+    Groups are numbered from `group_offset` so they do not collide with simulated pairs.
+    """
+    held = [Path(p).stem for p in scans if scan_split(Path(p).stem) != 'train']
+    if held:
+        raise ValueError(f'real training scans: {", ".join(held)} are held out for evaluation')
+    if cache is not None and Path(cache).is_file():
+        LOGGER.info('using cached patches %s', cache)
+        return MinedPatches.load(Path(cache))
+    overlap = check_overlap_range(overlap, 'real overlap')
+    jobs = []
+    for path in scans:
+        for variant in variants:
+            for index in range(first_index, first_index + pairs_per_scan):
+                jobs.append((group_offset + len(jobs), str(path), variant, index, overlap,
+                             config, num_keypoints, seed, augment))
+    parts = _run_jobs(_mine_scan_one, jobs, workers=workers, desc='mining real-scan pairs',
+                      progress=progress)
     return _collect(parts, cache)
 
 
