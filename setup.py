@@ -62,8 +62,8 @@ setup(
         'console_scripts': [
             'vrhcf = vrhcf_core.cli:main',
             'register_node = vrhcf_ros.register_node:main',
-            'make_bag = vrhcf_ros.bag_tools:make_bag_main',
-            'play_bag = vrhcf_ros.bag_tools:play_bag_main',
+            'make_bag = vrhcf_ros.tools.bag_writer:make_bag_main',
+            'play_bag = vrhcf_ros.tools.bag_player:play_bag_main',
         ],
     },
 )

@@ -2,8 +2,9 @@
 
 Reading functions are duck-typed and work on rclpy messages and on messages deserialized by the
 `rosbags` library alike; building functions create rclpy message classes (sensor_msgs,
-geometry_msgs, visualization_msgs, diagnostic_msgs), imported only when first used. Nothing
-here imports rclpy.node.
+geometry_msgs, visualization_msgs, diagnostic_msgs), imported only when first used, and
+`RosbagsMessages` builds their rosbags twins for writing bags without ROS. Nothing here imports
+rclpy.node.
 """
 from .diagnostics import (
     ERROR,
@@ -36,6 +37,13 @@ from .pointcloud2 import (
     unpack_rgb,
     xyz_to_pointcloud2,
 )
+from .rosbags_msgs import (
+    INFINITE_DURATION,
+    PointColumn,
+    RosbagsMessages,
+    offered_qos,
+    xyz_columns,
+)
 from .transforms import (
     NS_PER_S,
     StampError,
@@ -55,6 +63,7 @@ __all__ = [
     'DiagnosticsError',
     'ERROR',
     'format_value',
+    'INFINITE_DURATION',
     'INLIER_ID',
     'level_to_byte',
     'make_diagnostic_array',
@@ -62,15 +71,18 @@ __all__ = [
     'MarkerError',
     'matrix_to_quaternion',
     'matrix_to_transform_stamped',
+    'offered_qos',
     'OK',
     'OUTLIER_ID',
     'pack_rgb',
     'PointCloud2Error',
+    'PointColumn',
     'pointcloud2_to_array',
     'pointcloud2_to_xyz',
     'PointFieldLayout',
     'quaternion_to_matrix',
     'read_layout',
+    'RosbagsMessages',
     'SOURCE_KEYPOINTS_ID',
     'STALE',
     'NS_PER_S',
@@ -84,5 +96,6 @@ __all__ = [
     'unpack_rgb',
     'validate_rigid',
     'WARN',
+    'xyz_columns',
     'xyz_to_pointcloud2',
 ]

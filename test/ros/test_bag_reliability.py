@@ -18,7 +18,8 @@ import bag_support as bs
 import numpy as np
 import pytest
 
-from vrhcf_ros.regression import Collector, NodeProcess, run_regression
+from msg_adapters import stamp_to_nanoseconds, transform_to_matrix
+from vrhcf_ros.tools.regression import Collector, NodeProcess, run_regression
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -73,7 +74,7 @@ def test_twenty_percent_of_targets_dropped_never_mispairs(tmp_path):
 
 def test_looped_bag_keeps_working(tmp_path):
     """Three passes of a 2 s bag: stamps jump back twice; the node keeps pairing correctly."""
-    from vrhcf_ros.bag_tools import BagPlayer
+    from vrhcf_ros.tools.bag_player import BagPlayer
 
     bag = bs.write_synthetic_bag(tmp_path / 'loop', frames=20)
     ros = bs.RosSide('vrhcf_loop_test')
@@ -117,10 +118,8 @@ def test_looped_bag_keeps_working(tmp_path):
     transforms = collector.snapshot(collector.transforms)
     last_pass = [r for r in transforms if r.wall_s > restarts[-1]]
     assert last_pass, 'no output after the bag looped'
-    from msg_adapters import transform_to_matrix
-
     for received in transforms:
-        stamp = received.msg.header.stamp.sec * 10**9 + received.msg.header.stamp.nanosec
+        stamp = stamp_to_nanoseconds(received.msg.header.stamp)
         T_gt = bs.frame_transform(int(round(_relative_s(stamp) * 10)))
         assert bs.exact(transform_to_matrix(received.msg), T_gt)
 
@@ -128,7 +127,7 @@ def test_looped_bag_keeps_working(tmp_path):
 def test_incompatible_qos_publisher_is_reported(tmp_path):
     """A best-effort publisher cannot reach a reliable subscription: the node says so in
     /diagnostics (ERROR) and its log; the player reports it from its side too."""
-    from vrhcf_ros.bag_tools import BagPlayer
+    from vrhcf_ros.tools.bag_player import BagPlayer
 
     bag = bs.write_synthetic_bag(tmp_path / 'qos', frames=5, reliable=False)
     ros = bs.RosSide('vrhcf_qos_test')
@@ -163,7 +162,7 @@ def test_load_100k_point_clouds_at_10_hz_for_30_s(tmp_path):
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
 
-    from vrhcf_ros.bag_tools import CAMERA_TOPIC, LIDAR_TOPIC, SimBagSpec, write_sim_bag
+    from vrhcf_ros.tools.bag_writer import CAMERA_TOPIC, LIDAR_TOPIC, SimBagSpec, write_sim_bag
 
     # Real sensor data: a 400 x 250 organized depth cloud (100k points) and an OS-64 scan
     # (~120k points), four of each, re-stamped as they are published.
@@ -237,7 +236,7 @@ def test_load_100k_point_clouds_at_10_hz_for_30_s(tmp_path):
     fitted_mb = 20.0 * np.polyfit(window[:, 0], window[:, 1], 1)[0]
     d = collector.latest_diagnostics()[-1]
     outputs = collector.snapshot(collector.transforms)
-    stamps = [r.msg.header.stamp.sec * 10**9 + r.msg.header.stamp.nanosec for r in outputs]
+    stamps = [stamp_to_nanoseconds(r.msg.header.stamp) for r in outputs]
     latencies = np.array([r.wall_s - s / 1e9 for r, s in zip(outputs, stamps)])
     published = len(published_stamps)
     cloud_rejects = sum(v for k, v in d.items() if k.startswith(('rejected.source.',

@@ -19,6 +19,7 @@ import bag_support as bs
 import numpy as np
 import pytest
 
+from msg_adapters import stamp_to_nanoseconds
 from vrhcf_core.eval.bag_dataset import (
     BagError,
     BagPairDataset,
@@ -29,7 +30,8 @@ from vrhcf_core.eval.bag_dataset import (
     pair_by_stamp,
     typestore,
 )
-from vrhcf_ros.bag_tools import (
+from vrhcf_ros.tools.bag_player import parse_remaps, qos_from_offers, split_ros_args
+from vrhcf_ros.tools.bag_writer import (
     CAMERA_POSE_TOPIC,
     CAMERA_TOPIC,
     EXTRINSIC_TOPIC,
@@ -37,9 +39,6 @@ from vrhcf_ros.bag_tools import (
     SFM_TOPIC,
     TF_STATIC_TOPIC,
     SimBagSpec,
-    parse_remaps,
-    qos_from_offers,
-    split_ros_args,
     write_sim_bag,
 )
 
@@ -155,12 +154,13 @@ def test_make_bag_kinect_sfm(tmp_path):
 
 def test_make_bag_cli(tmp_path):
     out = tmp_path / 'cli'
-    args = [sys.executable, '-m', 'vrhcf_ros.bag_tools', '--help']
-    assert subprocess.run(args, capture_output=True, env=_env(), timeout=60).returncode == 0
-    command = [sys.executable, '-c', 'import sys; from vrhcf_ros.bag_tools import make_bag_main;'
-               ' sys.exit(make_bag_main())', '--frames', '1', '--seed', '1', '--width', '32',
-               '--height', '24', '--lidar', 'vlp16', '--storage', 'sqlite3', '--output',
-               str(out)]
+    for module in ('vrhcf_ros.tools.bag_writer', 'vrhcf_ros.tools.bag_player'):
+        args = [sys.executable, '-m', module, '--help']
+        assert subprocess.run(args, capture_output=True, env=_env(), timeout=60).returncode == 0
+    command = [sys.executable, '-c', 'import sys; from vrhcf_ros.tools.bag_writer import '
+               'make_bag_main; sys.exit(make_bag_main())', '--frames', '1', '--seed', '1',
+               '--width', '32', '--height', '24', '--lidar', 'vlp16', '--storage', 'sqlite3',
+               '--output', str(out)]
     result = subprocess.run(command, capture_output=True, text=True, env=_env(), timeout=120)
     assert result.returncode == 0, result.stderr
     assert (out / 'metadata.yaml').exists() and 'wrote' in result.stderr
@@ -273,7 +273,7 @@ def test_vrhcf_eval_dataset_bag(synthetic_bag, tmp_path):
 def test_qos_from_offers_and_arguments():
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
-    from vrhcf_ros.bag_tools import _qos
+    from msg_adapters import offered_qos as _qos
 
     latched = qos_from_offers([_qos(transient_local=True, depth=1)], message_count=3)
     assert latched.durability == DurabilityPolicy.TRANSIENT_LOCAL and latched.depth == 10
@@ -298,7 +298,7 @@ def ros():
 
 
 def _play(ros, bag, **kwargs):
-    from vrhcf_ros.bag_tools import BagPlayer
+    from vrhcf_ros.tools.bag_player import BagPlayer
 
     publications = []
     player = BagPlayer(ros.node, bag, on_publish=lambda *a: publications.append(a), **kwargs)
@@ -421,7 +421,7 @@ def test_player_loop_and_clock(ros, tmp_path):
     assert stats.loops >= 2
     assert stamps[:8] == stamps[:4] * 2  # the bag starts over: stamps jump back
     assert bs.wait_for(lambda: len(clocks) > 5, 5.0)
-    times = [c.clock.sec * 10**9 + c.clock.nanosec for c in clocks]
+    times = [stamp_to_nanoseconds(c.clock) for c in clocks]
     assert min(times) >= bs.START_NS - 1000 and max(times) <= bs.START_NS + 400_000_000
     assert any(b < a for a, b in zip(times, times[1:]))  # /clock jumps back on the loop too
 
@@ -443,7 +443,7 @@ def test_player_reports_incompatible_qos(ros, tmp_path):
 
 
 def test_player_rejects_unknown_topics(ros, synthetic_bag):
-    from vrhcf_ros.bag_tools import BagPlayer
+    from vrhcf_ros.tools.bag_player import BagPlayer
 
     with pytest.raises(BagError, match='not in'):
         BagPlayer(ros.node, synthetic_bag, topics=['/nope'])
@@ -465,7 +465,7 @@ def test_round_trip_make_bag_play_bag_record(ros, tmp_path):
              EXTRINSIC_TOPIC: 'geometry_msgs/msg/TransformStamped'}
     recorder = bs.RawRecorder(ros.node, {CAMERA_TOPIC: PointCloud2, LIDAR_TOPIC: PointCloud2,
                                          EXTRINSIC_TOPIC: TransformStamped})
-    command = [sys.executable, '-c', 'import sys; from vrhcf_ros.bag_tools import '
+    command = [sys.executable, '-c', 'import sys; from vrhcf_ros.tools.bag_player import '
                'play_bag_main; sys.exit(play_bag_main())', str(original), '--rate', '2',
                '--topics', *types, '--wait-for-subscribers', '60', '--delay', '0.5']
     result = subprocess.run(command, capture_output=True, text=True, env=_env(), timeout=120)
@@ -479,8 +479,8 @@ def test_round_trip_make_bag_play_bag_record(ros, tmp_path):
 
 
 def test_play_bag_cli_errors(tmp_path):
-    base = [sys.executable, '-c', 'import sys; from vrhcf_ros.bag_tools import play_bag_main; '
-            'sys.exit(play_bag_main())']
+    base = [sys.executable, '-c', 'import sys; from vrhcf_ros.tools.bag_player import '
+            'play_bag_main; sys.exit(play_bag_main())']
     missing = subprocess.run(base + [str(tmp_path / 'missing')], capture_output=True,
                              text=True, env=_env(), timeout=60)
     assert missing.returncode == 2 and 'no such bag' in missing.stderr

@@ -10,8 +10,8 @@ import sys
 import bag_support as bs
 import pytest
 
-from vrhcf_ros.bag_tools import SimBagSpec, write_sim_bag
-from vrhcf_ros.regression import format_parameter, parse_diagnostic_value, run_regression
+from vrhcf_ros.tools.bag_writer import SimBagSpec, write_sim_bag
+from vrhcf_ros.tools.regression import format_parameter, parse_diagnostic_value, run_regression
 
 pytestmark = pytest.mark.ros
 
@@ -74,10 +74,10 @@ def test_regression_real_node_on_a_simulated_bag(tmp_path):
 
 def test_regression_cli_rejects_bad_arguments(tmp_path):
     env = dict(os.environ)
-    bad = subprocess.run([sys.executable, '-m', 'vrhcf_ros.regression', str(tmp_path), '-p',
+    bad = subprocess.run([sys.executable, '-m', 'vrhcf_ros.tools.regression', str(tmp_path), '-p',
                           'nonsense'], capture_output=True, text=True, env=env, timeout=60)
     assert bad.returncode == 2 and 'NAME:=VALUE' in bad.stderr
-    missing = subprocess.run([sys.executable, '-m', 'vrhcf_ros.regression',
+    missing = subprocess.run([sys.executable, '-m', 'vrhcf_ros.tools.regression',
                               str(tmp_path / 'missing')], capture_output=True, text=True,
                              env=env, timeout=60)
     assert missing.returncode == 1 and 'no such bag' in missing.stderr

@@ -9,16 +9,20 @@ differs from the ground truth at its stamp can only come from a target of anothe
 """
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 import contextlib
 import math
 from pathlib import Path
 import sys
 import threading
 import time
-from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from msg_adapters import NS_PER_S, RosbagsMessages, offered_qos, xyz_columns
+from vrhcf_core.eval.bag_dataset import header_from_cdr, open_bag, typestore
 
 TEST_DIR = Path(__file__).resolve().parent
 SOURCE_TOPIC = '/cam/points'
@@ -26,8 +30,7 @@ TARGET_TOPIC = '/lidar/points'
 GT_TOPIC = '/ground_truth/transform'
 SOURCE_FRAME = 'cam_optical'
 TARGET_FRAME = 'lidar'
-START_NS = 1_714_000_000 * 1_000_000_000
-_NS = 1_000_000_000
+START_NS = 1_714_000_000 * NS_PER_S
 
 
 def frame_transform(k: int) -> np.ndarray:
@@ -42,17 +45,16 @@ def base_cloud(num_points: int = 400, seed: int = 5) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-3.0, 3.0, (num_points, 3)).astype(np.float32)
 
 
-def _cloud_msg(messages: Any, points: np.ndarray, stamp_ns: int, frame_id: str) -> bytes:
-    from vrhcf_ros.bag_tools import _xyz_columns
-
-    msg = messages.pointcloud2(stamp_ns, frame_id, 1, len(points), _xyz_columns(points), 12,
+def _cloud_msg(messages: RosbagsMessages, points: np.ndarray, stamp_ns: int,
+               frame_id: str) -> bytes:
+    msg = messages.pointcloud2(stamp_ns, frame_id, 1, len(points), xyz_columns(points), 12,
                                is_dense=True)
     return messages.serialize(msg)
 
 
 def write_synthetic_bag(path: Path, *, frames: int = 40, rate_hz: float = 10.0,
                         target_offset_s: float = 0.02, drop_targets: Iterable[int] = (),
-                        target_gap_s: Optional[Tuple[float, float]] = None,
+                        target_gap_s: tuple[float, float] | None = None,
                         storage: str = 'mcap', compression: str = 'none', version: int = 9,
                         reliable: bool = True, num_points: int = 400) -> Path:
     """Write a synthetic bag (see the module docstring).
@@ -63,9 +65,7 @@ def write_synthetic_bag(path: Path, *, frames: int = 40, rate_hz: float = 10.0,
     """
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
-    from vrhcf_ros.bag_tools import _Messages, _qos
-
-    messages = _Messages()
+    messages = RosbagsMessages(typestore())
     base = base_cloud(num_points)
     drop = set(drop_targets)
     writer = Writer(path, version=version, storage_plugin=(
@@ -77,22 +77,22 @@ def write_synthetic_bag(path: Path, *, frames: int = 40, rate_hz: float = 10.0,
     writer.set_custom_data('vrhcf.target_topic', TARGET_TOPIC)
     writer.set_custom_data('vrhcf.gt_topic', GT_TOPIC)
     store = messages.store
-    cloud_qos = _qos(reliable=reliable, depth=10)
+    cloud_qos = offered_qos(reliable=reliable, depth=10)
     with writer:
         source = writer.add_connection(SOURCE_TOPIC, 'sensor_msgs/msg/PointCloud2',
                                        typestore=store, offered_qos_profiles=[cloud_qos])
         target = writer.add_connection(TARGET_TOPIC, 'sensor_msgs/msg/PointCloud2',
                                        typestore=store, offered_qos_profiles=[cloud_qos])
         gt = writer.add_connection(GT_TOPIC, 'geometry_msgs/msg/TransformStamped',
-                                   typestore=store, offered_qos_profiles=[_qos(depth=100)])
+                                   typestore=store, offered_qos_profiles=[offered_qos(depth=100)])
         for k in range(frames):
-            stamp_ns = START_NS + int(round(k / rate_hz * _NS))
+            stamp_ns = START_NS + int(round(k / rate_hz * NS_PER_S))
             T = frame_transform(k)
             writer.write(gt, stamp_ns - 1000, messages.serialize(messages.transform_stamped(
                 T, TARGET_FRAME, SOURCE_FRAME, stamp_ns)))
             writer.write(source, stamp_ns, _cloud_msg(messages, base, stamp_ns, SOURCE_FRAME))
-            target_ns = stamp_ns + int(round(target_offset_s * _NS))
-            t_s = (target_ns - START_NS) / _NS
+            target_ns = stamp_ns + int(round(target_offset_s * NS_PER_S))
+            t_s = (target_ns - START_NS) / NS_PER_S
             if k in drop or (target_gap_s is not None
                              and target_gap_s[0] <= t_s < target_gap_s[1]):
                 continue
@@ -132,7 +132,7 @@ class KabschRegistrar:
             message='' if len(source) == len(target) else 'sizes differ')
 
 
-def kabsch_node_command(delay_s: float = 0.05) -> List[str]:
+def kabsch_node_command(delay_s: float = 0.05) -> list[str]:
     """A register_node process whose registrar is KabschRegistrar (ROS arguments follow)."""
     code = ('import sys; sys.path.insert(0, {!r}); import bag_support; '
             'from vrhcf_ros.register_node import main; '
@@ -186,7 +186,7 @@ class RosSide:
 class RawRecorder:
     """Raw subscriptions that keep every serialized message with its arrival time."""
 
-    def __init__(self, node: Any, topics: Dict[str, Any], *, qos: Optional[Any] = None) -> None:
+    def __init__(self, node: Any, topics: dict[str, Any], *, qos: Any | None = None) -> None:
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
         # Reliable and volatile matches every recorded offer (latched ones too, for messages
@@ -195,7 +195,7 @@ class RawRecorder:
                                 reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.VOLATILE)
         self._lock = threading.Lock()
-        self.messages: Dict[str, List[Tuple[float, bytes]]] = {t: [] for t in topics}
+        self.messages: dict[str, list[tuple[float, bytes]]] = {t: [] for t in topics}
         self.types = dict(topics)
         for topic, msg_type in topics.items():
             node.create_subscription(msg_type, topic, self._callback(topic), qos, raw=True)
@@ -210,15 +210,13 @@ class RawRecorder:
         with self._lock:
             return len(self.messages[topic])
 
-    def payloads(self, topic: str) -> List[bytes]:
+    def payloads(self, topic: str) -> list[bytes]:
         with self._lock:
             return [data for _, data in self.messages[topic]]
 
-    def write_bag(self, path: Path, msgtypes: Dict[str, str]) -> None:
+    def write_bag(self, path: Path, msgtypes: dict[str, str]) -> None:
         """Write what was received as a rosbag2 bag (serialized data as received)."""
         from rosbags.rosbag2 import StoragePlugin, Writer
-
-        from vrhcf_core.eval.bag_dataset import typestore
 
         with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
             for topic, msgtype in msgtypes.items():
@@ -226,14 +224,12 @@ class RawRecorder:
                 with self._lock:
                     received = list(self.messages[topic])
                 for wall_s, data in received:
-                    writer.write(connection, int(wall_s * _NS), data)
+                    writer.write(connection, int(wall_s * NS_PER_S), data)
 
 
-def bag_payloads(path: Path, topics: Optional[Sequence[str]] = None) -> Dict[str, List[bytes]]:
+def bag_payloads(path: Path, topics: Sequence[str] | None = None) -> dict[str, list[bytes]]:
     """{topic: [serialized messages in log order]} of a bag."""
-    from vrhcf_core.eval.bag_dataset import open_bag
-
-    out: Dict[str, List[bytes]] = {}
+    out: dict[str, list[bytes]] = {}
     with contextlib.closing(open_bag(path)) as reader:
         connections = [c for c in reader.connections if topics is None or c.topic in topics]
         for connection, _, data in reader.messages(connections=connections):
@@ -257,8 +253,6 @@ def rotation_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
 
 def header_stamp(data: bytes) -> int:
     """Header stamp (ns) of a serialized Header-first message."""
-    from vrhcf_core.eval.bag_dataset import header_from_cdr
-
     return header_from_cdr(data)[0]
 
 
@@ -267,4 +261,4 @@ def set_header_stamp(data: bytearray, stamp_ns: int) -> None:
     import struct
 
     assert data[1] & 1, 'little-endian CDR expected'
-    struct.pack_into('<iI', data, 4, stamp_ns // _NS, stamp_ns % _NS)
+    struct.pack_into('<iI', data, 4, stamp_ns // NS_PER_S, stamp_ns % NS_PER_S)

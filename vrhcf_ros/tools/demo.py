@@ -28,21 +28,23 @@ from pathlib import Path
 import shutil
 import sys
 import time
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any
 
 import numpy as np
 
-from vrhcf_core.eval.bag_dataset import GroundTruth, open_bag, read_cloud
-from vrhcf_ros.bag_tools import SimBagSpec, write_sim_bag
-from vrhcf_ros.regression import Collector, RegressionReport, run_regression
+from msg_adapters import INLIER_ID, NS_PER_S, OUTLIER_ID, stamp_to_nanoseconds
+from vrhcf_core.eval.bag_dataset import GroundTruth, header_from_cdr, open_bag, read_cloud
+from vrhcf_core.eval.metrics import rotation_error_deg, translation_error_m
+from vrhcf_core.pose import weighted_svd
+from vrhcf_ros.tools.bag_writer import SimBagSpec, write_sim_bag
+from vrhcf_ros.tools.regression import Collector, RegressionReport, run_regression
 
 LOGGER = logging.getLogger('vrhcf_ros.tools.demo')
-_NS_PER_S = 1_000_000_000
 
 DEMO_SPEC = SimBagSpec(scenario='kinect-lidar', frames=40, seed=7, width=320, height=240,
                        lidar='hdl32')
 DEMO_RATE = 0.25
-NODE_PARAMETERS: Dict[str, Any] = {
+NODE_PARAMETERS: dict[str, Any] = {
     'mode': 'calibrate',
     'preset': 'auto',
     'reliable_input': True,
@@ -63,9 +65,7 @@ def _rpy_deg(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_euler('xyz', degrees=True)
 
 
-def _errors(T: np.ndarray, T_gt: np.ndarray) -> Tuple[float, float]:
-    from vrhcf_core.eval.metrics import rotation_error_deg, translation_error_m
-
+def _errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
     return (float(rotation_error_deg(T[:3, :3], T_gt[:3, :3])),
             float(translation_error_m(T[:3, 3], T_gt[:3, 3])))
 
@@ -93,20 +93,18 @@ def ensure_bag(directory: Path, spec: SimBagSpec) -> Path:
 
 
 def per_pair_transforms(bag: Path, report: RegressionReport,
-                        collector: Collector) -> Dict[int, np.ndarray]:
+                        collector: Collector) -> dict[int, np.ndarray]:
     """{source stamp: T_target_source of that pair alone}, from ~/aligned_points.
 
     The node publishes the source cloud (its finite points, in message order) moved by the
     pair's estimate, so a Kabsch fit between the recorded cloud and that one recovers it.
     """
-    from vrhcf_core.pose import weighted_svd
-
     log_by_stamp = _source_log_times(bag, report.source_topic)
     transforms = {}
     with contextlib.closing(open_bag(bag)) as reader:
         for received in collector.snapshot(collector.aligned):
             header, aligned = received.msg
-            stamp_ns = int(header.stamp.sec) * _NS_PER_S + int(header.stamp.nanosec)
+            stamp_ns = stamp_to_nanoseconds(header.stamp)
             if stamp_ns not in log_by_stamp:
                 continue
             source = read_cloud(reader, report.source_topic, log_by_stamp[stamp_ns], stamp_ns)
@@ -117,31 +115,29 @@ def per_pair_transforms(bag: Path, report: RegressionReport,
     return transforms
 
 
-def _source_log_times(bag: Path, topic: str) -> Dict[int, int]:
-    from vrhcf_core.eval.bag_dataset import header_from_cdr
-
+def _source_log_times(bag: Path, topic: str) -> dict[int, int]:
     with contextlib.closing(open_bag(bag)) as reader:
         connections = [c for c in reader.connections if c.topic == topic]
         return {header_from_cdr(raw)[0]: log_ns
                 for _, log_ns, raw in reader.messages(connections=connections)}
 
 
-def _nearest_message(bag: Path, topic: str, stamp_ns: int) -> Tuple[int, int]:
+def _nearest_message(bag: Path, topic: str, stamp_ns: int) -> tuple[int, int]:
     """(log_ns, stamp_ns) of the `topic` message stamped nearest to `stamp_ns`."""
     times = _source_log_times(bag, topic)
     best = min(times, key=lambda s: abs(s - stamp_ns))
     return times[best], best
 
 
-def print_pairs(report: RegressionReport, raw: Dict[int, np.ndarray], T_gt: np.ndarray,
-                start_ns: int) -> List[Dict[str, float]]:
+def print_pairs(report: RegressionReport, raw: dict[int, np.ndarray], T_gt: np.ndarray,
+                start_ns: int) -> list[dict[str, float]]:
     """One line per accepted pair; returns the rows (for the plot and the JSON report)."""
     rows = []
     print(f'\n{"pair (bag time)":>16}  {"this pair RE / TE":>22}  '
           f'{"running calibration RE / TE":>30}')
     for index, output in enumerate(report.outputs):
         T_raw = raw.get(output.stamp_ns)
-        t_s = (output.stamp_ns - start_ns) / _NS_PER_S
+        t_s = (output.stamp_ns - start_ns) / NS_PER_S
         row = {'t_s': t_s, 'calib_re_deg': output.re_deg, 'calib_te_m': output.te_m,
                'latency_s': output.latency_s}
         if T_raw is not None:
@@ -155,8 +151,8 @@ def print_pairs(report: RegressionReport, raw: Dict[int, np.ndarray], T_gt: np.n
     return rows
 
 
-def print_calibration(T_est: np.ndarray, T_gt: np.ndarray, diagnostics: Dict[str, Any],
-                      frames: Tuple[str, str]) -> None:
+def print_calibration(T_est: np.ndarray, T_gt: np.ndarray, diagnostics: dict[str, Any],
+                      frames: tuple[str, str]) -> None:
     re_deg, te_m = _errors(T_est, T_gt)
     parent, child = frames
     print(f'\ncalibrated extrinsic T_{parent}_{child} (maps {child} points into {parent}):')
@@ -173,14 +169,12 @@ def print_calibration(T_est: np.ndarray, T_gt: np.ndarray, diagnostics: Dict[str
           ' cm')
 
 
-def _marker_lines(collector: Collector, stamp_ns: int) -> Tuple[np.ndarray, np.ndarray]:
+def _marker_lines(collector: Collector, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
     """(inlier segments (L, 2, 3), outlier segments) of the markers stamped `stamp_ns`."""
-    from msg_adapters import INLIER_ID, OUTLIER_ID
-
     inliers = outliers = np.zeros((0, 2, 3))
     for received in collector.snapshot(collector.markers):
         for marker in received.msg.markers:
-            stamp = int(marker.header.stamp.sec) * _NS_PER_S + int(marker.header.stamp.nanosec)
+            stamp = stamp_to_nanoseconds(marker.header.stamp)
             if stamp != stamp_ns or marker.id not in (INLIER_ID, OUTLIER_ID):
                 continue
             ends = np.array([[p.x, p.y, p.z] for p in marker.points]).reshape(-1, 2, 3)
@@ -192,8 +186,8 @@ def _marker_lines(collector: Collector, stamp_ns: int) -> Tuple[np.ndarray, np.n
 
 
 def plot_demo(path: Path, *, source: np.ndarray, target: np.ndarray, T_est: np.ndarray,
-              lines: Tuple[np.ndarray, np.ndarray], rows: List[Dict[str, float]], title: str,
-              frames: Tuple[str, str]) -> None:
+              lines: tuple[np.ndarray, np.ndarray], rows: list[dict[str, float]], title: str,
+              frames: tuple[str, str]) -> None:
     """Before / after (top and side views) with correspondence lines, and errors over time."""
     import matplotlib
 
@@ -294,7 +288,7 @@ def plot_demo(path: Path, *, source: np.ndarray, target: np.ndarray, T_est: np.n
     plt.close(fig)
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog='python -m vrhcf_ros.tools.demo', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--output', default='demo', help='folder for the bag, PNG and report')
@@ -313,8 +307,8 @@ def main(argv: Optional[List[str]] = None) -> int:
           f'{args.rate:g} ...', flush=True)
     try:
         report, collector = run_regression(
-            bag, rate=args.rate, parameters=parameters, collect_markers=True,
-            collect_aligned=True, collect_calibration=True, log_path=output / 'node.log',
+            bag, rate=args.rate, parameters=parameters,
+            collect=('markers', 'aligned', 'calibration'), log_path=output / 'node.log',
             progress=lambda text: print(f'  {text}', flush=True))
     except Exception as error:  # any failure to run is the demo failing, said in one line
         print(f'demo: FAILED: {error}', file=sys.stderr)
