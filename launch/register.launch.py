@@ -1,68 +1,66 @@
 """Launch the vrhcf registration node (and optionally RViz) on a real ROS 2 Jazzy install.
 
     ros2 launch vrhcf_ros register.launch.py source_topic:=/camera/depth/points \\
-        target_topic:=/lidar/points mode:=calibrate rviz:=true
+        target_topic:=/lidar/points params_file:=my_robot.yaml mode:=calibrate rviz:=true
+
+Parameters, lowest precedence first: the shipped defaults (config/register_node.yaml), your
+`params_file`, then the arguments you give here; an argument you do not give is not passed, so
+your file's value stands (vrhcf_ros.tools.launch_params holds this logic and its tests).
+`ros2 launch vrhcf_ros register.launch.py --show-args` lists the arguments.
 
 `launch` and `launch_ros` come with a ROS install; they are not on PyPI, so nothing in the
 package imports this file.
 """
-from launch.actions import DeclareLaunchArgument
-from launch.conditions import IfCondition
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from pathlib import Path
+
+from ament_index_python.packages import get_package_share_directory
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch_ros.actions import Node
-from launch_ros.parameter_descriptions import ParameterValue
-from launch_ros.substitutions import FindPackageShare
 
 from launch import LaunchDescription
+from vrhcf_ros.tools.launch_params import (
+    LAUNCH_ARGUMENTS,
+    launch_values,
+    node_parameters,
+    parse_bool,
+    ros_arguments,
+    rviz_parameters,
+)
 
-ARGUMENTS = [
-    ('source_topic', '/camera/depth/points', 'Source cloud topic (e.g. the depth camera).'),
-    ('target_topic', '/lidar/points', 'Target cloud topic (e.g. the LiDAR).'),
-    ('params_file', PathJoinSubstitution([FindPackageShare('vrhcf_ros'), 'config',
-                                          'register_node.yaml']),
-     'Parameter file for the node.'),
-    ('mode', 'continuous', 'continuous | on_demand | calibrate.'),
-    ('preset', 'auto', 'auto | fast | paper | handcrafted.'),
-    ('device', 'auto', 'auto | cpu | cuda.'),
-    ('calibration_file', 'vrhcf_calibration.yaml', 'Where ~/save_calibration writes.'),
-    ('use_sim_time', 'false', 'Use /clock (bag replay with --clock).'),
-    ('rviz', 'false', 'Start RViz with rviz/vrhcf.rviz.'),
-]
+PACKAGE = 'vrhcf_ros'
+
+
+def launch_setup(context, *args, **kwargs) -> list:
+    """The node (and RViz) from the launch arguments' values in `context`."""
+    values = launch_values({a.name: context.launch_configurations[a.name]
+                            for a in LAUNCH_ARGUMENTS if a.name in context.launch_configurations})
+    share = Path(get_package_share_directory(PACKAGE))
+    actions = [Node(
+        package=PACKAGE,
+        executable='register_node',
+        name='vrhcf_register',
+        namespace=values['namespace'],
+        output='screen',
+        emulate_tty=True,
+        parameters=node_parameters(share / 'config' / 'register_node.yaml', values),
+        ros_arguments=ros_arguments(values),
+        remappings=[
+            ('source/points', values['source_topic']),
+            ('target/points', values['target_topic']),
+        ],
+    )]
+    if parse_bool('rviz', values['rviz']):
+        actions.append(Node(
+            package='rviz2',
+            executable='rviz2',
+            name='vrhcf_rviz',
+            arguments=['-d', str(share / 'rviz' / 'vrhcf.rviz')],
+            parameters=rviz_parameters(values),
+        ))
+    return actions
 
 
 def generate_launch_description() -> LaunchDescription:
-    declared = [DeclareLaunchArgument(name, default_value=default, description=description)
-                for name, default, description in ARGUMENTS]
-    register = Node(
-        package='vrhcf_ros',
-        executable='register_node',
-        name='vrhcf_register',
-        output='screen',
-        emulate_tty=True,
-        parameters=[
-            LaunchConfiguration('params_file'),
-            {
-                'mode': LaunchConfiguration('mode'),
-                'preset': LaunchConfiguration('preset'),
-                'device': LaunchConfiguration('device'),
-                'calibration_file': LaunchConfiguration('calibration_file'),
-                'use_sim_time': ParameterValue(LaunchConfiguration('use_sim_time'),
-                                               value_type=bool),
-            },
-        ],
-        remappings=[
-            ('source/points', LaunchConfiguration('source_topic')),
-            ('target/points', LaunchConfiguration('target_topic')),
-        ],
-    )
-    rviz = Node(
-        package='rviz2',
-        executable='rviz2',
-        name='vrhcf_rviz',
-        arguments=['-d', PathJoinSubstitution([FindPackageShare('vrhcf_ros'), 'rviz',
-                                               'vrhcf.rviz'])],
-        parameters=[{'use_sim_time': ParameterValue(LaunchConfiguration('use_sim_time'),
-                                                    value_type=bool)}],
-        condition=IfCondition(LaunchConfiguration('rviz')),
-    )
-    return LaunchDescription(declared + [register, rviz])
+    declared = [DeclareLaunchArgument(a.name, default_value=a.default,
+                                      description=a.description) for a in LAUNCH_ARGUMENTS]
+    return LaunchDescription(declared + [OpaqueFunction(function=launch_setup)])
