@@ -51,7 +51,9 @@ setup(
             'ruff>=0.5',
             'psutil>=5.9',
             'colcon-common-extensions>=0.3',
+            'ray>=2.9',  # the eval engine's test runs 2 local workers
         ],
+        'ray': ['ray>=2.9'],  # vrhcf eval --engine ray
     },
     zip_safe=True,
     maintainer='vrhcf maintainers',
