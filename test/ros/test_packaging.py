@@ -1,6 +1,9 @@
-"""Packaging: package.xml, the ament index under the venv prefix, and a real colcon build."""
+"""Packaging: package.xml (rosdep keys, declared imports), the ament index under the venv
+prefix, and a real colcon build."""
+import ast
 import os
 from pathlib import Path
+import re
 import shutil
 import subprocess
 import sys
@@ -8,6 +11,60 @@ import xml.etree.ElementTree as ET
 
 ROOT = Path(__file__).resolve().parents[2]
 EXECUTABLES = ('register_node', 'make_bag', 'play_bag', 'vrhcf')
+
+# Keys rosdep resolves on Jazzy, checked against ros/rosdistro: the ROS packages of
+# jazzy/distribution.yaml and the python3-* keys of rosdep/base.yaml and rosdep/python.yaml.
+# python3-safetensors-pip and any fpsample key do not exist there.
+JAZZY_ROS_PACKAGES = {
+    'ament_flake8', 'ament_index_python', 'ament_pep257', 'builtin_interfaces',
+    'diagnostic_msgs', 'diagnostic_updater', 'geometry_msgs', 'launch', 'launch_ros',
+    'rcl_interfaces', 'rclpy', 'rosgraph_msgs', 'rviz2', 'sensor_msgs', 'std_msgs', 'std_srvs',
+    'tf2_msgs', 'tf2_ros_py', 'visualization_msgs',
+}
+JAZZY_ROSDEP_KEYS = {
+    'python3-hypothesis', 'python3-matplotlib', 'python3-numpy', 'python3-open3d',
+    'python3-open3d-pip', 'python3-psutil', 'python3-pytest', 'python3-pytorch-pip',
+    'python3-rosbags-pip', 'python3-scipy', 'python3-torch', 'python3-tqdm', 'python3-yaml',
+}
+# Top-level module imported -> the key that installs it.
+IMPORT_KEYS = {
+    'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml',
+    'matplotlib': 'python3-matplotlib', 'tqdm': 'python3-tqdm', 'torch': 'python3-torch',
+    'open3d': 'python3-open3d', 'rosbags': 'python3-rosbags-pip', 'psutil': 'python3-psutil',
+    'hypothesis': 'python3-hypothesis', 'pytest': 'python3-pytest', 'tf2_ros': 'tf2_ros_py',
+    **{name: name for name in JAZZY_ROS_PACKAGES},
+}
+# Imported but without a rosdep key: package.xml's comment and the README give the pip step.
+PIP_ONLY = {'safetensors', 'fpsample'}
+# Imported only by optional features, documented as such in package.xml.
+OPTIONAL = {'ray'}
+OWN = {'vrhcf_core', 'msg_adapters', 'vrhcf_ros'}
+
+
+def _declared(*tags):
+    root = ET.parse(ROOT / 'package.xml').getroot()
+    return [e.text.strip() for e in root if e.tag in tags]
+
+
+def _third_party_imports(*folders):
+    """{top-level module: [files]} of every import (function-local ones included), less the
+    standard library, the project's packages and the test suite's own modules."""
+    local = OWN | {path.stem for path in (ROOT / 'test').rglob('*.py')}
+    found = {}
+    for folder in folders:
+        for path in sorted((ROOT / folder).rglob('*.py')):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.Import):
+                    names = [alias.name for alias in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    names = [node.module]
+                else:
+                    continue
+                for name in names:
+                    top = name.split('.')[0]
+                    if top not in sys.stdlib_module_names and top not in local:
+                        found.setdefault(top, []).append(str(path.relative_to(ROOT)))
+    return found
 
 
 def test_package_xml_is_format_3_ament_python_with_real_dependencies():
@@ -21,6 +78,36 @@ def test_package_xml_is_format_3_ament_python_with_real_dependencies():
         assert needed in depends, needed
     maintainer = root.find('maintainer')
     assert '@' in maintainer.get('email') and '.' in maintainer.get('email').split('@')[1]
+
+
+def test_package_xml_keys_resolve_with_rosdep_on_jazzy():
+    declared = _declared('depend', 'exec_depend', 'build_depend', 'build_export_depend',
+                         'test_depend', 'buildtool_depend')
+    assert len(declared) == len(set(declared)), 'a key is declared twice'
+    unknown = set(declared) - JAZZY_ROS_PACKAGES - JAZZY_ROSDEP_KEYS
+    assert not unknown, f'not resolvable by rosdep on Jazzy: {sorted(unknown)}'
+    for key in ('python3-safetensors-pip', 'python3-fpsample-pip'):
+        assert key not in declared
+
+
+def test_every_imported_module_is_declared_or_documented():
+    runtime = set(_declared('depend', 'exec_depend'))
+    tests = runtime | set(_declared('test_depend'))
+    comment = ' '.join(c for c in re.findall(r'<!--(.*?)-->', (ROOT / 'package.xml').read_text(),
+                                                re.S))
+    readme = (ROOT / 'README.md').read_text()
+    for folders, keys in ((('vrhcf_core', 'msg_adapters', 'vrhcf_ros', 'launch'), runtime),
+                          (('test',), tests)):
+        for module, files in sorted(_third_party_imports(*folders).items()):
+            if module in PIP_ONLY:
+                assert re.search(rf'pip install [^\n]*\b{module}\b', comment), module
+                assert re.search(rf'pip install [^\n]*\b{module}\b', readme), module
+            elif module in OPTIONAL:
+                assert module in comment, f'{module}: say in package.xml that it is optional'
+            else:
+                assert module in IMPORT_KEYS, f'{module} (imported by {files[:3]}) has no key'
+                assert IMPORT_KEYS[module] in keys, (
+                    f'{module} (imported by {files[:3]}) needs {IMPORT_KEYS[module]} declared')
 
 
 def test_layout_from_the_product_card():
