@@ -21,7 +21,8 @@ import numpy as np
 
 from vrhcf_core.errors import VrhcfError
 
-__all__ = ['InputError', 'as_generator', 'sanitize_points', 'preprocess_cloud', 'voxel_downsample']
+__all__ = ['InputError', 'as_generator', 'sanitize_points', 'preprocess_cloud', 'voxel_downsample',
+           'voxel_downsample_attributes']
 
 
 class InputError(VrhcfError):
@@ -109,6 +110,17 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     Returns:
         (M, 3) float32 centroids, one per occupied voxel, in ascending voxel-key order.
     """
+    inverse, num_voxels = _voxel_inverse(points, voxel_size_m)
+    count = np.bincount(inverse, minlength=num_voxels).astype(np.float64)  # (M,)
+    centroids = np.empty((num_voxels, 3), dtype=np.float64)
+    for axis in range(3):
+        centroids[:, axis] = np.bincount(inverse, weights=points[:, axis], minlength=num_voxels)
+    centroids /= count[:, None]
+    return centroids.astype(np.float32)
+
+
+def _voxel_inverse(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray, int]:
+    """(N,) voxel index of each point, voxels numbered in ascending key order, and M."""
     keys = np.floor(points / voxel_size_m).astype(np.int64)  # (N, 3)
     keys -= keys.min(axis=0)
     dims = keys.max(axis=0) + 1
@@ -118,13 +130,45 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     else:  # a huge extent (astronomic coordinates, tiny voxels): row-wise unique
         _, inverse = np.unique(keys, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
-    num_voxels = int(inverse.max()) + 1
+    return inverse, int(inverse.max()) + 1
+
+
+def voxel_downsample_attributes(points: np.ndarray, voxel_size_m: float,
+                                *attributes: np.ndarray) -> tuple[np.ndarray, ...]:
+    """`voxel_downsample` that also averages per-point attributes (colours, intensity, ...).
+
+    Args:
+        points: (N, 3) float array, finite.
+        voxel_size_m: edge length of a voxel, > 0.
+        attributes: arrays of N rows each, (N,) or (N, ...).
+
+    Returns:
+        (centroids (M, 3) float32, *each attribute averaged per voxel, (M, ...)), voxels in
+        `voxel_downsample`'s order; integer attributes are rounded back to their dtype.
+    """
+    if voxel_size_m <= 0.0:
+        raise InputError(f'voxel_size_m must be > 0, got {voxel_size_m}')
+    for index, values in enumerate(attributes):
+        if len(values) != len(points):
+            raise InputError(f'attributes[{index}] has {len(values)} rows, points have '
+                             f'{len(points)}')
+    if len(points) == 0:
+        return (np.zeros((0, 3), dtype=np.float32), *attributes)
+    inverse, num_voxels = _voxel_inverse(points, voxel_size_m)
     count = np.bincount(inverse, minlength=num_voxels).astype(np.float64)  # (M,)
-    centroids = np.empty((num_voxels, 3), dtype=np.float64)
-    for axis in range(3):
-        centroids[:, axis] = np.bincount(inverse, weights=points[:, axis], minlength=num_voxels)
-    centroids /= count[:, None]
-    return centroids.astype(np.float32)
+    out = []
+    for values in (points, *attributes):
+        flat = values.reshape(len(values), -1).astype(np.float64)  # (N, C)
+        mean = np.empty((num_voxels, flat.shape[1]), dtype=np.float64)
+        for column in range(flat.shape[1]):
+            mean[:, column] = np.bincount(inverse, weights=flat[:, column],
+                                          minlength=num_voxels)
+        mean /= count[:, None]
+        if np.issubdtype(values.dtype, np.integer):
+            mean = np.round(mean)
+        dtype = np.float32 if values is points else values.dtype
+        out.append(mean.astype(dtype).reshape((num_voxels,) + values.shape[1:]))
+    return tuple(out)
 
 
 def _check_float(value: Any, name: str, *, allow_inf: bool = False) -> float:

@@ -142,3 +142,16 @@ def test_shared_scans_are_all_split_and_held_out_ones_build():
     pair = next(p for p in held if p.name == 'sun3d_home_at_cloud_bin_2/lidar/0')
     source, target = pair.load()
     assert 0.2 <= pair.meta['overlap'] <= 0.7 and len(source) > 1000 and len(target) > 1000
+
+
+def test_scan_and_dataset_pairs_satisfy_the_pair_protocol(tmp_path, room):
+    from vrhcf_core.eval.datasets import RegistrationPair
+    from vrhcf_core.eval.pair_protocol import PairLike
+
+    np.save(tmp_path / 'my_scan.npy', room.astype(np.float32))
+    lazy = ScanDataset(tmp_path, split='all', variants=['density'], pairs_per_scan=1)[0]
+    built = make_scan_pair(room, name='room', variant='density')
+    listed = RegistrationPair('a', 'pairs', tmp_path / 'my_scan.npy', tmp_path / 'my_scan.npy',
+                              np.eye(4))
+    for pair in (lazy, built, listed):
+        assert isinstance(pair, PairLike), type(pair)

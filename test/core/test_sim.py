@@ -20,7 +20,7 @@ from vrhcf_core.sim import (
     rig_sequence,
 )
 from vrhcf_core.sim.overlap import measure_overlap
-from vrhcf_core.sim.scene import pose_matrix
+from vrhcf_core.transforms import make_transform
 
 SMALL_CAMERA = DepthCamera(width=160, height=120)
 
@@ -293,7 +293,7 @@ def test_pair_ground_truth_aligns_the_clouds(scenario, difficulty):
     assert np.mean(distance < 2 * limit) > 0.5
     # a 3 deg, 5 cm error is clearly worse
     c, s = math.cos(math.radians(3)), math.sin(math.radians(3))
-    wrong = T @ pose_matrix(np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), (0.05, 0.05, 0.05))
+    wrong = T @ make_transform(np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), (0.05, 0.05, 0.05))
     wrong_distance, _ = tree.query(_transform(wrong, pair.source))
     assert np.median(wrong_distance) > 1.5 * np.median(distance)
     assert pair.meta['scenario'] == scenario and pair.meta['difficulty'] == difficulty
@@ -393,3 +393,37 @@ def test_measure_overlap_of_half_shifted_planes():
     moved = np.eye(4)
     moved[2, 3] = 0.5  # lifted out of reach
     assert measure_overlap(source, target, moved).overlap == 0.0
+
+
+def test_voxel_downsample_attributes_averages_with_the_same_voxels():
+    from vrhcf_core.preprocess import voxel_downsample, voxel_downsample_attributes
+
+    points = np.array([[0.01, 0.01, 0.01], [0.03, 0.02, 0.01], [0.51, 0.0, 0.0]], np.float32)
+    colors = np.array([[10, 20, 30], [21, 40, 60], [200, 0, 0]], np.uint8)
+    intensity = np.array([1.0, 2.0, 7.0], np.float32)
+    centers, mean_colors, mean_intensity = voxel_downsample_attributes(points, 0.1, colors,
+                                                                      intensity)
+    assert np.array_equal(centers, voxel_downsample(points, 0.1))
+    assert mean_colors.dtype == np.uint8 and mean_colors.tolist() == [[16, 30, 45], [200, 0, 0]]
+    assert mean_intensity.tolist() == [1.5, 7.0]
+    with pytest.raises(ValueError, match='attributes'):
+        voxel_downsample_attributes(points, 0.1, colors[:2])
+
+
+def test_scene_modules_split_world_catalogue_and_layout():
+    from vrhcf_core.sim import furniture, layout, scene
+
+    room = layout.make_scene(3)
+    assert isinstance(room, scene.Scene) and scene.make_scene is layout.make_scene
+    parts, footprint, height = furniture.build_pillar(np.random.default_rng(0), 2.5)
+    assert height == 2.5 and len(parts) == 1 and min(footprint) > 0.0
+    assert {kind for kind, _, _ in furniture.WALL_KINDS} >= {'cabinet', 'shelf', 'desk'}
+
+
+def test_simulated_pairs_satisfy_the_pair_protocol():
+    from vrhcf_core.eval.pair_protocol import PairLike
+
+    pair = make_pair(21, scenario='kinect-kinect', camera=SMALL_CAMERA)
+    assert isinstance(pair, PairLike) and pair.category == 'kinect-kinect/easy'
+    source, target = pair.load()
+    assert source is pair.source and target is pair.target

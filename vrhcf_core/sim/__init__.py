@@ -5,11 +5,14 @@
     pair.source, pair.target, pair.T_target_source   # (N, 3), (M, 3), (4, 4) source -> target
     write_pairs('out', scenario='kinect-sfm', num_pairs=20, seed=1, difficulty='easy')
 
-Modules: `scene` (make_scene, Scene), `sensors` (DepthCamera, SpinningLidar,
+Modules: `scene` (Scene: the ray-cast world), `furniture` (the catalogue), `layout`
+(make_scene: the room), `sensors` (DepthCamera, SpinningLidar,
 SfmReconstruction), `rig` (Rig, Trajectory, rig_sequence), `pairs` (make_pair, write_pairs;
 `make_pair(..., overlap=(0.1, 0.6))` draws partial-overlap pairs), `overlap` (measure_overlap:
 the recorded two-sided overlap). Everything is deterministic per seed.
 """
+from vrhcf_core.preprocess import voxel_downsample_attributes as voxel_downsample  # old name
+from vrhcf_core.sim.layout import SceneConfig, make_scene
 from vrhcf_core.sim.overlap import Overlap, measure_overlap
 from vrhcf_core.sim.pairs import (
     DIFFICULTIES,
@@ -18,12 +21,11 @@ from vrhcf_core.sim.pairs import (
     Pair,
     make_pair,
     pair_seed,
-    voxel_downsample,
     write_pair,
     write_pairs,
 )
 from vrhcf_core.sim.rig import Rig, RigFrame, Trajectory, look_at, optical_rotation, rig_sequence
-from vrhcf_core.sim.scene import Material, Opening, Scene, SceneConfig, make_scene
+from vrhcf_core.sim.scene import Material, Opening, Scene
 from vrhcf_core.sim.sensors import (
     DepthCamera,
     DepthFrame,

@@ -32,13 +32,16 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from vrhcf_core.preprocess import voxel_downsample, voxel_downsample_attributes
+from vrhcf_core.sim.layout import make_scene
 from vrhcf_core.sim.overlap import check_overlap_range, measure_overlap
 from vrhcf_core.sim.rig import Rig, Trajectory, look_at, optical_rotation
-from vrhcf_core.sim.scene import Scene, make_scene, pose_matrix
+from vrhcf_core.sim.scene import Scene, rotation_z
 from vrhcf_core.sim.sensors import DepthCamera, SfmReconstruction, SpinningLidar
+from vrhcf_core.transforms import make_transform
 
 __all__ = ['DIFFICULTIES', 'SCENARIOS', 'TARGET_FILES', 'Pair', 'make_pair', 'pair_seed',
-           'voxel_downsample', 'write_pair', 'write_pairs']
+           'write_pair', 'write_pairs']
 
 logger = logging.getLogger(__name__)
 
@@ -83,7 +86,7 @@ _PROFILES = {
 
 @dataclass(eq=False)
 class Pair:
-    """A simulated registration pair.
+    """A simulated registration pair (satisfies `vrhcf_core.eval.pair_protocol.PairLike`).
 
     source (N, 3) float32 Kinect points (sensor frame), target (M, 3) float32 points,
     T_target_source (4, 4) float64; colours (uint8, or None) and the LiDAR's intensity and ring
@@ -100,6 +103,15 @@ class Pair:
     target_intensity: np.ndarray | None = None
     target_ring: np.ndarray | None = None
 
+    @property
+    def category(self) -> str:
+        """Reporting group '<scenario>/<difficulty>' (e.g. 'kinect-lidar/easy')."""
+        return f"{self.meta.get('scenario', 'sim')}/{self.meta.get('difficulty', '')}".rstrip('/')
+
+    def load(self) -> tuple[np.ndarray, np.ndarray]:
+        """(source, target): the pair protocol's access (`vrhcf_core.eval.pair_protocol`)."""
+        return self.source, self.target
+
 
 def pair_seed(seed: int, index: int) -> int:
     """Scene seed of pair `index` in a set made with `seed`: hashed, so sets made with
@@ -108,35 +120,16 @@ def pair_seed(seed: int, index: int) -> int:
     return int(state) & 0x7FFFFFFF
 
 
-def voxel_downsample(points: np.ndarray, voxel_size_m: float,
-                     *attributes: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Centroid per occupied voxel (deterministic, sorted by voxel): returns the (M, 3) points
-    and each (N, ...) attribute averaged (integer attributes rounded back to their dtype)."""
+def _thin(points: np.ndarray, voxel_size_m: float,
+          *attributes: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Centroids and averaged attributes per `voxel_size_m` voxel (0 = no thinning)."""
     if voxel_size_m <= 0.0 or len(points) == 0:
         return (points, *attributes)
-    keys = np.floor(points / voxel_size_m).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    out = []
-    for values in (points, *attributes):
-        values2d = values.reshape(len(values), -1).astype(np.float64)
-        sums = np.zeros((len(counts), values2d.shape[1]))
-        np.add.at(sums, inverse, values2d)
-        mean = sums / counts[:, None]
-        if np.issubdtype(values.dtype, np.integer):
-            mean = np.round(mean)
-        out.append(mean.astype(values.dtype).reshape((len(counts),) + values.shape[1:]))
-    return tuple(out)
+    return voxel_downsample_attributes(points, voxel_size_m, *attributes)
 
 
 def _apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return (points @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
-
-
-def _rot_z(yaw_rad: float) -> np.ndarray:
-    return Rotation.from_euler('z', yaw_rad).as_matrix()
 
 
 def _random_transform(rng: np.random.Generator, max_rotation_deg: float,
@@ -147,13 +140,13 @@ def _random_transform(rng: np.random.Generator, max_rotation_deg: float,
     direction = rng.normal(size=3)
     direction /= np.linalg.norm(direction)
     translation = direction * max_translation_m * rng.random() ** (1.0 / 3.0)
-    return pose_matrix(Rotation.from_rotvec(axis * angle).as_matrix(), translation)
+    return make_transform(Rotation.from_rotvec(axis * angle).as_matrix(), translation)
 
 
 def _overlap(source_in_target: np.ndarray, target: np.ndarray, radius_m: float) -> float:
     """View coverage: share of (0.05 m thinned) source points with a target point within
     `radius_m` (the default pairs' acceptance test; `measure_overlap` is the recorded one)."""
-    probe = voxel_downsample(source_in_target, 0.05)[0]
+    probe = voxel_downsample(source_in_target, 0.05)
     distance, _ = cKDTree(target).query(probe, k=1, distance_upper_bound=radius_m)
     return float(np.mean(np.isfinite(distance)))
 
@@ -180,7 +173,7 @@ def _usable_view(frame, min_valid: float, min_points_25mm: int, scene: Scene | N
         return False
     if scene is not None and _object_share(scene, frame) < min_object_share:
         return False
-    return len(voxel_downsample(frame.valid_points(), 0.025)[0]) >= min_points_25mm
+    return len(voxel_downsample(frame.valid_points(), 0.025)) >= min_points_25mm
 
 
 def _handheld_pose(scene: Scene, trajectory: Trajectory,
@@ -191,7 +184,7 @@ def _handheld_pose(scene: Scene, trajectory: Trajectory,
         return None
     R = optical_rotation(rng.uniform(-np.pi, np.pi), math.radians(rng.uniform(-5.0, 35.0)),
                          math.radians(rng.normal(0.0, 3.0)))
-    return pose_matrix(R, position)
+    return make_transform(R, position)
 
 
 def _sfm_views(scene: Scene, T_world_camera: np.ndarray, look_at_point: np.ndarray,
@@ -255,7 +248,7 @@ def _partial_lidar(scene: Scene, trajectory: Trajectory, distance: float,
     """A LiDAR pose and sensor that see only part of the camera's view (and much else)."""
     step = rng.uniform(*PARTIAL.lidar_trajectory_offset_m) * rng.choice([-1.0, 1.0])
     base = trajectory.pose_at_distance(distance + step)
-    base[:3, :3] = base[:3, :3] @ _rot_z(rng.uniform(-np.pi, np.pi))
+    base[:3, :3] = base[:3, :3] @ rotation_z(rng.uniform(-np.pi, np.pi))
     offset = rng.uniform(-PARTIAL.lidar_mount_offset_m, PARTIAL.lidar_mount_offset_m, 2)
     height = rng.uniform(*PARTIAL.lidar_height_m)
     position = base[:3, 3] + base[:3, :3] @ np.array([offset[0], offset[1], 0.0])
@@ -266,7 +259,7 @@ def _partial_lidar(scene: Scene, trajectory: Trajectory, distance: float,
         preset = str(rng.choice(PARTIAL.lidar_presets))
         lidar = SpinningLidar.preset(preset, max_range_m=float(
             rng.uniform(*PARTIAL.lidar_max_range_m)))
-    T_world_lidar = pose_matrix(base[:3, :3], position)
+    T_world_lidar = make_transform(base[:3, :3], position)
     # the sector kept is centred near the direction of what the camera looks at
     look = T_world_camera[:3, 3] + 2.0 * T_world_camera[:3, 2]
     look_lidar = np.linalg.inv(T_world_lidar)[:3, :3] @ (look - position)
@@ -364,7 +357,7 @@ def make_pair(seed: int, *, scenario: str = 'kinect-lidar', difficulty: str = 'e
             distance = rng.uniform(0.0, trajectory.length_m)
             base = trajectory.pose_at_distance(distance)
             # the robot turns on the spot: any heading at a point of the loop
-            base[:3, :3] = base[:3, :3] @ _rot_z(rng.uniform(-np.pi, np.pi))
+            base[:3, :3] = base[:3, :3] @ rotation_z(rng.uniform(-np.pi, np.pi))
             T_world_camera = base @ rig.T_base_camera
         else:
             T_world_camera = _handheld_pose(scene, trajectory, rng)
@@ -373,7 +366,7 @@ def make_pair(seed: int, *, scenario: str = 'kinect-lidar', difficulty: str = 'e
         frame = camera.capture(scene, T_world_camera, rng)
         if not _usable_view(frame, min_valid, min_source_points, scene):
             continue
-        source, source_colors = voxel_downsample(frame.valid_points(), voxel_size_m,
+        source, source_colors = _thin(frame.valid_points(), voxel_size_m,
                                                  frame.valid_colors())
         T_perturb = _random_transform(rng, profile.max_rotation_deg, profile.max_translation_m)
         target_colors = intensity = ring = None
@@ -429,7 +422,7 @@ def make_pair(seed: int, *, scenario: str = 'kinect-lidar', difficulty: str = 'e
                 if not partial:
                     raise
                 continue
-            target, target_colors = voxel_downsample(cloud.points, voxel_size_m, cloud.colors)
+            target, target_colors = _thin(cloud.points, voxel_size_m, cloud.colors)
             T_target_source = T_perturb @ T_world_camera
             meta['T_world_views'] = [v.tolist() for v in views]
             meta['sfm_outlier_ratio'] = sfm.outlier_ratio
@@ -445,8 +438,8 @@ def make_pair(seed: int, *, scenario: str = 'kinect-lidar', difficulty: str = 'e
                 move = rng.uniform(*baseline_range) * np.array(
                     [math.cos(heading), math.sin(heading), rng.uniform(-0.2, 0.2)])
                 tilt = Rotation.from_euler('x', rng.normal(0.0, 5.0), degrees=True).as_matrix()
-                R2 = _rot_z(turn) @ T_world_camera[:3, :3] @ tilt  # turn about z, tilt optics
-                T_world_camera2 = pose_matrix(R2, T_world_camera[:3, 3] + move)
+                R2 = rotation_z(turn) @ T_world_camera[:3, :3] @ tilt  # turn about z, tilt optics
+                T_world_camera2 = make_transform(R2, T_world_camera[:3, 3] + move)
                 if partial:  # from elsewhere, at a point beside what the first view sees
                     aim = _partial_look_point(scene, look, rng,
                                               PARTIAL.kinect_look_offset_m)
@@ -462,7 +455,7 @@ def make_pair(seed: int, *, scenario: str = 'kinect-lidar', difficulty: str = 'e
                 frame2 = None
             if frame2 is None:
                 continue
-            target, target_colors = voxel_downsample(frame2.valid_points(), voxel_size_m,
+            target, target_colors = _thin(frame2.valid_points(), voxel_size_m,
                                                      frame2.valid_colors())
             T_target_source = T_perturb @ np.linalg.inv(T_world_camera2) @ T_world_camera
             meta['T_world_camera2'] = T_world_camera2.tolist()

@@ -14,8 +14,9 @@ from typing import Iterator, Sequence
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from vrhcf_core.sim.scene import Scene, pose_matrix
+from vrhcf_core.sim.scene import Scene, rotation_z
 from vrhcf_core.sim.sensors import DepthCamera, DepthFrame, LidarScan, SpinningLidar
+from vrhcf_core.transforms import make_transform
 
 __all__ = ['Rig', 'RigFrame', 'Trajectory', 'look_at', 'optical_rotation', 'rig_sequence']
 
@@ -47,15 +48,15 @@ def look_at(eye: Sequence[float], target: Sequence[float], *,
         raise ValueError('look_at needs eye and target apart')
     yaw = math.atan2(d[1], d[0])
     pitch_down = -math.asin(np.clip(d[2] / norm, -1.0, 1.0))
-    return pose_matrix(optical_rotation(yaw, pitch_down, roll_rad), eye)
+    return make_transform(optical_rotation(yaw, pitch_down, roll_rad), eye)
 
 
 def _default_base_camera() -> np.ndarray:
-    return pose_matrix(optical_rotation(0.0, math.radians(15.0)), (0.2, 0.0, 0.9))
+    return make_transform(optical_rotation(0.0, math.radians(15.0)), (0.2, 0.0, 0.9))
 
 
 def _default_base_lidar() -> np.ndarray:
-    return pose_matrix(None, (0.0, 0.0, 0.6))
+    return make_transform(np.eye(3), (0.0, 0.0, 0.6))
 
 
 @dataclass(eq=False)
@@ -79,10 +80,10 @@ class Rig:
                 camera: DepthCamera | None = None,
                 lidar: SpinningLidar | None = None) -> 'Rig':
         """A rig with the camera `camera_forward_m` ahead of and `camera_up_m` above the LiDAR."""
-        return cls(T_base_camera=pose_matrix(
+        return cls(T_base_camera=make_transform(
                        optical_rotation(0.0, math.radians(camera_pitch_down_deg)),
                        (camera_forward_m, 0.0, lidar_height_m + camera_up_m)),
-                   T_base_lidar=pose_matrix(None, (0.0, 0.0, lidar_height_m)),
+                   T_base_lidar=make_transform(np.eye(3), (0.0, 0.0, lidar_height_m)),
                    camera=camera or DepthCamera(),
                    lidar=lidar or SpinningLidar.preset('vlp16'))
 
@@ -139,9 +140,7 @@ class Trajectory:
         x, y = self._spline(u)
         dx, dy = self._spline(u, 1)
         yaw = math.atan2(dy, dx)
-        c, si = math.cos(yaw), math.sin(yaw)
-        return pose_matrix(np.array([[c, -si, 0.0], [si, c, 0.0], [0.0, 0.0, 1.0]]),
-                           (x, y, 0.0))
+        return make_transform(rotation_z(yaw), (x, y, 0.0))
 
     def pose_at(self, time_s: float) -> np.ndarray:
         """(4, 4) T_world_base at `time_s` seconds after the start."""

@@ -1,0 +1,40 @@
+"""The one pair protocol: what evaluation, training and the bench read from any pair.
+
+Simulated pairs (`vrhcf_core.sim.Pair`), dataset pairs (`vrhcf_core.eval.datasets.
+RegistrationPair`), real-scan-derived pairs (`vrhcf_core.eval.scans`) and bag pairs
+(`vrhcf_core.eval.bag_dataset.BagPair`) all satisfy it structurally (no base class):
+
+    source, target = pair.load()      # (N, 3), (M, 3) float32, each in its own frame
+    pair.T_target_source              # (4, 4) float64: maps source points into the target frame
+    pair.name, pair.category          # unique name in its set; the reporting group
+    pair.meta                         # dict of extras (overlap, seed, poses, file paths, ...)
+
+The clouds come from `load()` rather than from attributes because file- and bag-backed pairs
+read them only when asked; in-memory pairs return their arrays.
+"""
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = ['PairLike']
+
+
+@runtime_checkable
+class PairLike(Protocol):
+    """A registration problem with its ground truth (see the module docstring)."""
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def category(self) -> str: ...
+
+    @property
+    def meta(self) -> dict: ...
+
+    @property
+    def T_target_source(self) -> np.ndarray: ...
+
+    def load(self) -> tuple[np.ndarray, np.ndarray]: ...
