@@ -24,15 +24,19 @@
     max_future_stamp_s: 5.0
     warn_period_s: 5.0
 
-    # Quality gate: a result is published only when it converged and passes all three.
-    # On simulated Kinect/LiDAR rigs correct results scored fitness 0.78-0.99 (0.78: VLP-16 at
-    # ground truth) and gross failures 0.14-0.55; 10-13 of 500 correspondences were inliers.
+    # Acceptance: these configure the library's AcceptanceConfig, the one gate (the node does
+    # not judge quality again). confidence is the calibrated probability that the pose is right.
     min_inliers: 10
-    min_inlier_ratio: 0.02
-    min_fitness: 0.7
+    min_inlier_ratio: 0.0
+    min_confidence: 0.5
 
     # Outputs.
-    publish_tf: true            # needs tf2_ros (present in a ROS install)
+    # tf (needs tf2_ros and tf2_msgs, present in a ROS install). calibrate mode: the calibration
+    # parent_frame -> child_frame (or tf_child_frame) on /tf_static once converged and on save.
+    # Other modes: each accepted result on /tf, only to tf_child_frame and only when it is set.
+    # An edge whose child already has another parent in tf is refused (see /diagnostics).
+    publish_tf: true
+    tf_child_frame: ""          # e.g. camera_link_vrhcf; "" = calibration.child_frame
     publish_aligned_points: false
     max_marker_lines: 200
     diagnostics_period_s: 1.0
@@ -54,6 +58,11 @@
     # Calibration mode (rigidly mounted sensors).
     calibration_file: vrhcf_calibration.yaml
     calibration:
+      # Frames the result is stated in (saved file, URDF joint, tf); "" = the target / source
+      # cloud's frame. E.g. parent_frame: lidar_link, child_frame: camera_link (the camera's
+      # root, without a parent yet); the chains to the clouds' frames are looked up in tf.
+      parent_frame: ""
+      child_frame: ""
       min_samples: 10
       max_samples: 500
       outlier_mad_scale: 3.0

@@ -256,13 +256,26 @@ class ExtrinsicCalibrator:
 
 
 def estimate_to_dict(estimate: CalibrationEstimate, *, parent_frame: str, child_frame: str,
-                     stamp_s: Optional[float] = None) -> dict[str, Any]:
-    """A YAML-ready description of the estimate (translation, quaternion xyzw, URDF rpy)."""
-    T = estimate.transformation
+                     stamp_s: Optional[float] = None,
+                     T_parent_child: Optional[np.ndarray] = None,
+                     measured_frames: Optional[tuple[str, str]] = None) -> dict[str, Any]:
+    """A YAML-ready description of the estimate (translation, quaternion xyzw, URDF rpy).
+
+    ``T_parent_child`` (4, 4): the estimate stated between the frames the robot description
+    owns (default: the estimate itself, between the clouds' frames). ``measured_frames``
+    (target frame, source frame): also keep the measured T_target_source under 'measured', so
+    the file can be restored without tf.
+    """
+    T = estimate.transformation if T_parent_child is None else np.asarray(T_parent_child,
+                                                                          dtype=np.float64)
     rotation = Rotation.from_matrix(T[:3, :3])
     qx, qy, qz, qw = (float(v) for v in rotation.as_quat())
     roll, pitch, yaw = (float(v) for v in rotation.as_euler('xyz'))  # URDF: fixed X, Y, Z
     x, y, z = (float(v) for v in T[:3, 3])
+    measured = None
+    if measured_frames is not None:
+        measured = {'target_frame': measured_frames[0], 'source_frame': measured_frames[1],
+                    'matrix': [[float(v) for v in row] for row in estimate.transformation]}
     return {
         'parent_frame': parent_frame,
         'child_frame': child_frame,
@@ -282,13 +295,17 @@ def estimate_to_dict(estimate: CalibrationEstimate, *, parent_frame: str, child_
         'static_transform_publisher_args': (
             f'--x {x:.6f} --y {y:.6f} --z {z:.6f} --qx {qx:.9f} --qy {qy:.9f} --qz {qz:.9f} '
             f'--qw {qw:.9f} --frame-id {parent_frame} --child-frame-id {child_frame}'),
+        'measured': measured,
     }
 
 
 def urdf_joint_snippet(estimate: CalibrationEstimate, *, parent_frame: str, child_frame: str,
-                       joint_name: Optional[str] = None) -> str:
-    """A fixed URDF joint placing ``child_frame`` (source) in ``parent_frame`` (target)."""
-    values = estimate_to_dict(estimate, parent_frame=parent_frame, child_frame=child_frame)
+                       joint_name: Optional[str] = None,
+                       T_parent_child: Optional[np.ndarray] = None) -> str:
+    """A fixed URDF joint placing ``child_frame`` in ``parent_frame`` (T_parent_child, default
+    the estimate itself)."""
+    values = estimate_to_dict(estimate, parent_frame=parent_frame, child_frame=child_frame,
+                              T_parent_child=T_parent_child)
     t, rpy = values['translation'], values['rpy']
     name = joint_name or f'{parent_frame}_to_{child_frame}_joint'
     return (
@@ -305,8 +322,14 @@ def urdf_joint_snippet(estimate: CalibrationEstimate, *, parent_frame: str, chil
 
 def save_calibration(path: os.PathLike | str, estimate: CalibrationEstimate, *,
                      parent_frame: str, child_frame: str,
-                     stamp_s: Optional[float] = None) -> tuple[Path, Path]:
+                     stamp_s: Optional[float] = None,
+                     T_parent_child: Optional[np.ndarray] = None,
+                     measured_frames: Optional[tuple[str, str]] = None) -> tuple[Path, Path]:
     """Write the estimate to ``path`` (YAML) and a URDF joint beside it (``.urdf``).
+
+    The joint is ``parent_frame`` -> ``child_frame`` with ``T_parent_child`` (see
+    `estimate_to_dict`): frames the robot description owns, so pasting it never gives a frame
+    a second parent joint.
 
     Both files are written to a temporary name first and renamed, so a reader never sees a
     half-written calibration. Returns (yaml_path, urdf_path).
@@ -315,10 +338,12 @@ def save_calibration(path: os.PathLike | str, estimate: CalibrationEstimate, *,
     urdf_path = yaml_path.with_suffix('.urdf')
     yaml_path.parent.mkdir(parents=True, exist_ok=True)
     document = {'vrhcf_calibration': estimate_to_dict(
-        estimate, parent_frame=parent_frame, child_frame=child_frame, stamp_s=stamp_s)}
+        estimate, parent_frame=parent_frame, child_frame=child_frame, stamp_s=stamp_s,
+        T_parent_child=T_parent_child, measured_frames=measured_frames)}
     _write_atomic(yaml_path, yaml.safe_dump(document, sort_keys=False))
     _write_atomic(urdf_path, urdf_joint_snippet(
-        estimate, parent_frame=parent_frame, child_frame=child_frame))
+        estimate, parent_frame=parent_frame, child_frame=child_frame,
+        T_parent_child=T_parent_child))
     return yaml_path, urdf_path
 
 
@@ -345,3 +370,49 @@ def _write_atomic(path: Path, text: str) -> None:
     except BaseException:
         os.unlink(temporary)
         raise
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    x, y, z = (float(c) for c in v)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def fixed_axis_covariance(covariance_body: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """(6, 6) [x, y, z, rx, ry, rz] with the rotation about the parent's fixed axes (ROS's
+    PoseWithCovariance convention) from one with the rotation as a tangent at R (body axes, the
+    calibrator's ``log(R_mean^T R_i)``): the rotation block is turned by R."""
+    J = np.eye(6)
+    J[3:, 3:] = np.asarray(R, dtype=np.float64)
+    return J @ np.asarray(covariance_body, dtype=np.float64) @ J.T
+
+
+def registration_covariance(source_points: np.ndarray, T: np.ndarray,
+                            rmse_m: float) -> np.ndarray:
+    """(6, 6) fixed-axis covariance of a point-to-point pose T from its inlier source points
+    (K, 3): sigma^2 (sum J_i^T J_i)^-1 with J_i = [I, -[R p_i]x] and sigma^2 = rmse^2 / 3 per
+    axis (Gauss-Newton at the optimum). Infinite variances when K < 3 or rmse is not finite."""
+    points = np.asarray(source_points, dtype=np.float64).reshape(-1, 3)
+    if len(points) < 3 or not math.isfinite(rmse_m):
+        return np.diag(np.full(6, math.inf))
+    rotated = points @ np.asarray(T, dtype=np.float64)[:3, :3].T  # (K, 3)
+    information = np.zeros((6, 6))
+    for p in rotated:
+        J = np.hstack([np.eye(3), -_skew(p)])  # (3, 6)
+        information += J.T @ J
+    sigma2 = max(float(rmse_m) ** 2 / 3.0, 1e-12)
+    return sigma2 * np.linalg.pinv(information)
+
+
+def compose_covariance(covariance: np.ndarray, T_parent_target: np.ndarray,
+                       T_target_source: np.ndarray, T_source_child: np.ndarray) -> np.ndarray:
+    """Fixed-axis covariance (6, 6) of T_parent_child = A @ T @ B from that of T
+    (T_target_source), A and B being fixed chains: first-order propagation with
+    J = [[R_A, -R_A [R t_B]x], [0, R_A]]."""
+    A = np.asarray(T_parent_target, dtype=np.float64)
+    T = np.asarray(T_target_source, dtype=np.float64)
+    B = np.asarray(T_source_child, dtype=np.float64)
+    J = np.zeros((6, 6))
+    J[:3, :3] = A[:3, :3]
+    J[:3, 3:] = -A[:3, :3] @ _skew(T[:3, :3] @ B[:3, 3])
+    J[3:, 3:] = A[:3, :3]
+    return J @ np.asarray(covariance, dtype=np.float64) @ J.T

@@ -16,14 +16,18 @@ from msg_adapters import NS_PER_S, validate_rigid
 from vrhcf_core.calibration import CalibrationEstimate, ExtrinsicCalibrator, save_calibration
 from vrhcf_core.config import AcceptanceConfig
 from vrhcf_ros.inputs import Cloud
+from vrhcf_ros.prior import Prior, check_deviation, refine_from_prior
+from vrhcf_ros.tf_tree import Frames
 
 
 class RegistrationOutcome(Protocol):
     """The fields of `vrhcf_core.RegistrationResult` the node reads."""
 
     transformation: np.ndarray  # (4, 4) T_target_source
-    converged: bool
+    converged: bool  # == (reason == '')
+    reason: str  # '' or a key of vrhcf_core.scoring.REASONS
     message: str
+    confidence: float  # probability that the pose is right
     fitness: float
     num_inliers: int
     num_correspondences: int
@@ -34,7 +38,8 @@ class RegistrationOutcome(Protocol):
 
 
 class RegistrarLike(Protocol):
-    """A registrar: `register` estimates T_target_source; `set_acceptance` swaps the gate."""
+    """A registrar: `register` estimates T_target_source and judges it with the acceptance in
+    force; `set_acceptance` replaces that acceptance for later calls (thread safe)."""
 
     device: Any
 
@@ -46,22 +51,15 @@ class RegistrarLike(Protocol):
 RegistrarFactory = Callable[..., RegistrarLike]
 
 
-def check_quality(result: RegistrationOutcome, *, min_inliers: int, min_inlier_ratio: float,
-                  min_fitness: float) -> tuple[str, str]:
-    """('', '') when ``result`` may be published, else (reason key, human-readable reason)."""
+def verdict(result: RegistrationOutcome) -> tuple[str, str]:
+    """('', '') when ``result`` may be published, else (reason key, human-readable reason).
+
+    Quality was judged by the registrar (vrhcf_core.scoring.judge with the acceptance the node
+    configured); this only adds what is not a quality judgement: a transform that is not rigid.
+    """
     if not result.converged:
-        return 'not_converged', f'not converged: {result.message or "no reason given"}'
-    inliers = int(result.num_inliers)
-    correspondences = int(result.num_correspondences)
-    ratio = inliers / correspondences if correspondences else 0.0
-    if inliers < min_inliers:
-        return 'min_inliers', f'{inliers} inliers < min_inliers {min_inliers}'
-    if ratio < min_inlier_ratio:
-        return 'min_inlier_ratio', (f'inlier ratio {ratio:.3f} < min_inlier_ratio '
-                                    f'{min_inlier_ratio:.3f}')
-    if float(result.fitness) < min_fitness:
-        return 'min_fitness', (f'fitness {float(result.fitness):.3f} < min_fitness '
-                               f'{min_fitness:.3f}')
+        reason = getattr(result, 'reason', '') or 'not_converged'
+        return reason, result.message or reason
     try:
         validate_rigid(result.transformation)
     except ValueError as error:
@@ -122,43 +120,72 @@ class CalibrationSession:
             self.frames = None
             return count
 
-    def save(self, path: str) -> tuple[bool, str]:
-        """Write the estimate (YAML + URDF joint); (success, message for the caller)."""
+    def state(self) -> tuple[Optional[CalibrationEstimate], Optional[tuple[str, str]],
+                             Optional[int]]:
+        """(estimate, (target frame, source frame), stamp of the last sample in ns)."""
         with self._lock:
-            estimate, frames, stamp_ns = self._calibrator.estimate, self.frames, self.last_stamp_ns
-        if estimate is None or frames is None:
-            return False, ('no calibration samples yet (mode must be calibrate and results must '
-                           'pass the quality gate)')
-        parent, child = frames
-        yaml_path, urdf_path = save_calibration(
-            path, estimate, parent_frame=parent, child_frame=child,
-            stamp_s=None if stamp_ns is None else stamp_ns / NS_PER_S)
-        state = 'converged' if estimate.converged else 'NOT converged yet'
-        return True, (f'wrote {yaml_path} and {urdf_path}: {parent} <- {child}, {state}, '
-                      f'{estimate.num_inliers}/{estimate.num_samples} samples, spread '
-                      f'{estimate.rotation_spread_deg:.3f} deg / '
-                      f'{estimate.translation_spread_m:.4f} m')
+            return self._calibrator.estimate, self.frames, self.last_stamp_ns
+
+
+def save_stated(path: Any, estimate: CalibrationEstimate, frames: Frames,
+                T_parent_child: np.ndarray, stamp_ns: Optional[int]) -> str:
+    """Write the calibration stated in ``frames`` (YAML + URDF joint); the message to report."""
+    yaml_path, urdf_path = save_calibration(
+        path, estimate, parent_frame=frames.parent, child_frame=frames.child,
+        stamp_s=None if stamp_ns is None else stamp_ns / NS_PER_S,
+        T_parent_child=T_parent_child, measured_frames=(frames.target, frames.source))
+    state = 'converged' if estimate.converged else 'NOT converged yet'
+    return (f'wrote {yaml_path} and {urdf_path}: {frames.parent} <- {frames.child}, {state}, '
+            f'{estimate.num_inliers}/{estimate.num_samples} samples, spread '
+            f'{estimate.rotation_spread_deg:.3f} deg / {estimate.translation_spread_m:.4f} m')
 
 
 class Estimator:
-    """Registers one pair, applies the gate and feeds the calibration (ROS-free)."""
+    """Registers one pair, applies the prior and feeds the calibration (ROS-free).
+
+    Quality is the registrar's verdict (the one gate); the estimator adds only the prior: a
+    result too far from it is rejected ('prior_deviation'), and a failed global registration
+    is retried as ICP from it (vrhcf_ros.prior.refine_from_prior, judged by the same gate).
+    """
 
     def __init__(self, registrar: RegistrarLike, calibration: CalibrationSession) -> None:
         self.registrar = registrar
         self.calibration = calibration
+        self.prior: Optional[Prior] = None  # restored file, initial guess or tf (set by the node)
+
+    def current_prior(self, target_frame: str, source_frame: str,
+                      values: Mapping[str, Any]) -> Optional[Prior]:
+        """The converged running calibration (calibrate mode), else the stored prior."""
+        estimate, frames, _ = self.calibration.state()
+        if (values['mode'] == 'calibrate' and estimate is not None and estimate.converged
+                and frames == (target_frame, source_frame)):
+            return Prior(estimate.transformation, target_frame, source_frame, 'calibration')
+        prior = self.prior
+        return prior if prior is not None and prior.matches(target_frame, source_frame) else None
 
     def register(self, source: Cloud, target: Cloud, values: Mapping[str, Any]) -> Outcome:
         """The outcome for one pair; raises the registrar's InputError for unusable clouds."""
         started = time.monotonic()
         result = self.registrar.register(source.xyz, target.xyz)
+        prior = self.current_prior(target.frame_id, source.frame_id, values)
+        refined = ''
+        if not result.converged and prior is not None and values['prior.refine_icp']:
+            candidate = refine_from_prior(self.registrar, source.xyz, target.xyz, result,
+                                          prior.T_target_source)
+            if candidate is not None and candidate.converged:
+                result, refined = candidate, f', ICP from the prior ({prior.origin})'
         duration_s = time.monotonic() - started
-        reason, text = check_quality(result, min_inliers=values['min_inliers'],
-                                     min_inlier_ratio=values['min_inlier_ratio'],
-                                     min_fitness=values['min_fitness'])
+        reason, text = verdict(result)
+        if not reason and prior is not None:
+            text = check_deviation(result.transformation, prior,
+                                   max_deviation_deg=values['prior.max_deviation_deg'],
+                                   max_deviation_m=values['prior.max_deviation_m'])
+            reason = 'prior_deviation' if text else ''
         inliers, count = int(result.num_inliers), int(result.num_correspondences)
         ratio = inliers / count if count else 0.0
-        summary = (f'fitness={float(result.fitness):.3f}, inliers={inliers}/{count} (ratio '
-                   f'{ratio:.3f}), registration {duration_s:.2f} s')
+        summary = (f'confidence={float(result.confidence):.3f}, fitness='
+                   f'{float(result.fitness):.3f}, inliers={inliers}/{count} (ratio {ratio:.3f}), '
+                   f'registration {duration_s:.2f} s{refined}')
         T = np.asarray(result.transformation, dtype=np.float64)  # (4, 4) T_target_source
         if reason:
             return Outcome(result, False, reason, text, summary, duration_s, T, T)

@@ -166,3 +166,20 @@ def stamp_delay_s(now_ns: int, stamp_ns: int) -> Optional[float]:
         return None
     delay = (now_ns - stamp_ns) / NS_PER_S
     return delay if math.isfinite(delay) else None
+
+
+def header_delay_s(msg: Any, now_ns: int) -> Optional[float]:
+    """`stamp_delay_s` of a message's header; None when the stamp is unusable (validation
+    rejects the message and says why)."""
+    try:
+        return stamp_delay_s(now_ns, stamp_to_nanoseconds(msg.header.stamp))
+    except (ValueError, AttributeError):
+        return None
+
+
+def incompatible_qos_text(topic: str, info: Any) -> str:
+    """The warning for an incompatible-QoS event on a cloud subscription."""
+    policy = getattr(info, 'last_policy_kind', '?')
+    return (f'a publisher on {topic} offers QoS incompatible with this subscription '
+            f'({getattr(policy, "name", policy)}, total {getattr(info, "total_count", "?")}): '
+            'its clouds will not arrive; set reliable_input to match or change the publisher')

@@ -15,15 +15,17 @@ from sensor_msgs.msg import PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import (
+    NS_PER_S,
     correspondences_to_markers,
     make_diagnostic_array,
     make_diagnostic_status,
     matrix_to_quaternion,
     matrix_to_transform_stamped,
+    to_time_msg,
     xyz_to_pointcloud2,
 )
 from vrhcf_ros.inputs import Cloud
-from vrhcf_ros.qos import LATCHED, RELIABLE
+from vrhcf_ros.qos import LATCHED, RELIABLE, TF, TF_STATIC
 from vrhcf_ros.status import StatusFields
 from vrhcf_ros.throttle import Throttle
 
@@ -52,8 +54,8 @@ def pose_with_covariance(T: np.ndarray, covariance: np.ndarray, frame_id: str,
 
 
 class Outputs:
-    """Publishers of ~/transform, ~/correspondences, ~/aligned_points, ~/calibration and
-    /diagnostics on ``node``."""
+    """Publishers of ~/transform, ~/correspondences, ~/aligned_points, ~/calibration, ~/pose
+    and /diagnostics on ``node``."""
 
     def __init__(self, node: Any, throttle: Throttle) -> None:
         self._node = node
@@ -65,6 +67,7 @@ class Outputs:
         self.aligned_pub = node.create_publisher(PointCloud2, '~/aligned_points', RELIABLE)
         self.calibration_pub = node.create_publisher(PoseWithCovarianceStamped,
                                                      '~/calibration', LATCHED)
+        self.pose_pub = node.create_publisher(PoseWithCovarianceStamped, '~/pose', LATCHED)
         self.diagnostics_pub = node.create_publisher(DiagnosticArray, '/diagnostics', 10)
 
     @property
@@ -117,3 +120,33 @@ class Outputs:
         messages = [make_diagnostic_status(s.name, s.level, s.message, s.values,
                                            hardware_id=s.hardware_id) for s in statuses]
         return self.publish(self.diagnostics_pub, make_diagnostic_array(messages, stamp))
+
+
+try:  # tf2_msgs comes with a ROS install; the PyPI wheels do not have it
+    from tf2_msgs.msg import TFMessage
+except ImportError:  # pragma: no cover - depends on the installation
+    TFMessage = None
+
+
+class TfBroadcaster:
+    """`TfSink` over rclpy: /tf_static like tf2_ros's StaticTransformBroadcaster (transient
+    local, every static edge of this node in each message, one per child) and /tf."""
+
+    def __init__(self, node: Any, outputs: Outputs) -> None:
+        if TFMessage is None:
+            raise ImportError('tf2_msgs is not importable')
+        self._outputs = outputs
+        self._static: dict[str, TransformStamped] = {}
+        self.static_pub = node.create_publisher(TFMessage, '/tf_static', TF_STATIC)
+        self.dynamic_pub = node.create_publisher(TFMessage, '/tf', TF)
+
+    def send(self, parent_frame: str, child_frame: str, T_parent_child: np.ndarray,
+             stamp_ns: int, *, static: bool) -> None:
+        transform = matrix_to_transform_stamped(T_parent_child, parent_frame, child_frame,
+                                                to_time_msg(stamp_ns / NS_PER_S))
+        if static:
+            self._static[child_frame] = transform
+            self._outputs.publish(self.static_pub, TFMessage(transforms=list(
+                self._static.values())))
+        else:
+            self._outputs.publish(self.dynamic_pub, TFMessage(transforms=[transform]))

@@ -17,12 +17,14 @@ from typing import Any, Iterable, Mapping, Optional
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
-from vrhcf_core.config import RegistrationConfig
+from vrhcf_core.config import AcceptanceConfig, ConfigError, RegistrationConfig
 
 MODES = ('continuous', 'on_demand', 'calibrate')
 PRESET_CHOICES = ('auto', 'fast', 'paper', 'handcrafted')
 DEVICES = ('auto', 'cpu', 'cuda')
 SIDES = ('source', 'target')
+ACCEPTANCE_FIELDS = ('min_inliers', 'min_inlier_ratio', 'min_confidence')
+_ACCEPTANCE = AcceptanceConfig()  # the node's defaults are the library's
 PREPROCESS_FIELDS = ('voxel_size_m', 'min_range_m', 'max_range_m', 'crop_min', 'crop_max',
                      'max_points')
 
@@ -96,15 +98,17 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('pair_queue_size', 10,
               'Clouds buffered per stream while waiting for a partner.', read_only=True,
               min_value=1, max_value=1000),
-    ParamSpec('min_inliers', 10,
-              'Quality gate: minimum number of correspondences consistent with the estimate.',
-              min_value=0, max_value=1_000_000),
-    ParamSpec('min_inlier_ratio', 0.02,
-              'Quality gate: minimum share of correspondences consistent with the estimate.',
+    # The acceptance: these configure the library's AcceptanceConfig (Registrar.set_acceptance),
+    # the one gate (vrhcf_core.scoring.judge); the node does not judge quality again.
+    ParamSpec('min_inliers', _ACCEPTANCE.min_inliers,
+              'Acceptance: minimum number of correspondences consistent with the pose.',
+              min_value=3, max_value=1_000_000),
+    ParamSpec('min_inlier_ratio', _ACCEPTANCE.min_inlier_ratio,
+              'Acceptance: minimum share of correspondences consistent with the pose.',
               min_value=0.0, max_value=1.0),
-    ParamSpec('min_fitness', 0.7,
-              'Quality gate: minimum share of source points that land near target points '
-              '(gross failures score far lower; lower it for very sparse LiDARs).',
+    ParamSpec('min_confidence', _ACCEPTANCE.min_confidence,
+              'Acceptance: minimum calibrated probability that the pose is right (signals that '
+              'hold on partial overlap; lower it to accept more, raise it to be stricter).',
               min_value=0.0, max_value=1.0),
     ParamSpec('min_input_points', 100,
               'Reject clouds with fewer finite points than this.', min_value=1,
@@ -116,7 +120,21 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
               'Reject clouds stamped further than this ahead of the node clock.',
               min_value=0.0, max_value=1e6),
     ParamSpec('publish_tf', True,
-              'Also broadcast the transform on /tf (needs tf2_ros).'),
+              'Broadcast on tf (needs tf2_ros and tf2_msgs): in calibrate mode the calibration '
+              'parent_frame -> child_frame (or tf_child_frame) on /tf_static once converged and '
+              'on ~/save_calibration; in the other modes each accepted result on /tf, only to '
+              'tf_child_frame and only when it is set. An edge whose child already has another '
+              'parent in tf is never broadcast.'),
+    ParamSpec('tf_child_frame', '',
+              "Child frame of what goes on tf; '' = calibration.child_frame (calibrate mode "
+              "only). A new frame such as '<child_frame>_vrhcf' shows the estimate next to "
+              'the robot description without touching its tree.'),
+    ParamSpec('calibration.parent_frame', '',
+              "Frame the result is stated in (saved file, URDF joint, ~/pose, tf); '' = the "
+              "target cloud's frame. The chain to the target frame is looked up in tf."),
+    ParamSpec('calibration.child_frame', '',
+              "Frame placed by the result (e.g. the camera's root link); '' = the source "
+              "cloud's frame. The chain from the source frame is looked up in tf."),
     ParamSpec('publish_aligned_points', False,
               'Publish the source cloud moved into the target frame on ~/aligned_points.'),
     ParamSpec('max_marker_lines', 200, 'Correspondence lines drawn at most on ~/correspondences.',
@@ -130,7 +148,52 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
               'Minimum time between two warnings of the same kind (rate limit).', min_value=0.0,
               max_value=3600.0),
     ParamSpec('calibration_file', 'vrhcf_calibration.yaml',
-              '~/save_calibration writes the estimate here (YAML) and a URDF joint beside it.'),
+              '~/save_calibration writes the estimate here (YAML) and a URDF joint beside it; '
+              'a relative path lies below $ROS_HOME (default ~/.ros), not the working '
+              'directory.'),
+    ParamSpec('calibration.restore', True,
+              'At start, load calibration_file when it exists: it becomes the prior and is '
+              'republished (~/transform, ~/pose; /tf_static in calibrate mode).',
+              read_only=True),
+    ParamSpec('initial_guess.xyz', [],
+              'Initial guess of the extrinsic, translation [x, y, z] (m) from '
+              'calibration.parent_frame to calibration.child_frame, like a URDF joint origin; '
+              '[] = none (with .rpy [] too).', dynamic_typing=True),
+    ParamSpec('initial_guess.rpy', [],
+              'Initial guess, fixed-axis roll, pitch, yaw (rad) like a URDF joint origin.',
+              dynamic_typing=True),
+    ParamSpec('initial_guess.from_tf', False,
+              'Take the initial guess from tf (the nominal pose in the robot description) when '
+              "tf connects the two clouds' frames."),
+    ParamSpec('prior.max_deviation_deg', 10.0,
+              'Reject results rotated further than this from the prior (the running '
+              'calibration once converged, the restored file, the initial guess); 0 = off.',
+              min_value=0.0, max_value=180.0),
+    ParamSpec('prior.max_deviation_m', 0.25,
+              'Reject results translated further than this from the prior; 0 = off.',
+              min_value=0.0, max_value=1000.0),
+    ParamSpec('prior.refine_icp', True,
+              'When the global registration fails, try ICP from the prior (judged by the same '
+              'acceptance).'),
+    ParamSpec('max_time_without_accept_s', 30.0,
+              'Diagnostics warn when no transform was accepted for this long while pairs '
+              'arrive (continuous and calibrate modes); 0 = off.', min_value=0.0,
+              max_value=1e6),
+    ParamSpec('input_timeout_s', 1.0,
+              'Diagnostics warn when an input stream sends nothing for this long.',
+              min_value=0.01, max_value=3600.0),
+    ParamSpec('input_error_timeout_s', 5.0,
+              'Diagnostics report an error when an input stream sends nothing for this long.',
+              min_value=0.01, max_value=3600.0),
+    ParamSpec('input_max_delay_s', 5.0,
+              'Diagnostics warn when header stamps lag the node clock by more than this.',
+              min_value=0.0, max_value=1e6),
+    ParamSpec('source.min_rate_hz', 0.0,
+              'Diagnostics warn when the source stream is slower than this; 0 = not checked.',
+              min_value=0.0, max_value=10000.0),
+    ParamSpec('target.min_rate_hz', 0.0,
+              'Diagnostics warn when the target stream is slower than this; 0 = not checked.',
+              min_value=0.0, max_value=10000.0),
     ParamSpec('calibration.min_samples', 10,
               'Accepted estimates needed before the calibration can converge.', min_value=1,
               max_value=100_000),
@@ -189,6 +252,16 @@ def declare(node: Any, specs: Iterable[ParamSpec]) -> dict[str, Any]:
     return values
 
 
+def initial_guess(values: Mapping[str, Any]) -> Optional[tuple[tuple[float, ...],
+                                                                tuple[float, ...]]]:
+    """(xyz, rpy) of the initial_guess parameters, a missing half as zeros; None when unset."""
+    xyz, _ = _crop(values['initial_guess.xyz'], 'initial_guess.xyz')
+    rpy, _ = _crop(values['initial_guess.rpy'], 'initial_guess.rpy')
+    if xyz is None and rpy is None:
+        return None
+    return xyz or (0.0, 0.0, 0.0), rpy or (0.0, 0.0, 0.0)
+
+
 def _crop(value: Any, name: str) -> tuple[Optional[tuple[float, float, float]], Optional[str]]:
     if value is None or (hasattr(value, '__len__') and len(value) == 0):
         return None, None
@@ -219,6 +292,22 @@ def validate(values: Mapping[str, Any]) -> Optional[str]:
                 a < b for a, b in zip(crop_min, crop_max)):
             return (f'{side}.crop_max {list(crop_max)} must be > {side}.crop_min '
                     f'{list(crop_min)} on every axis')
+    for name in ('initial_guess.xyz', 'initial_guess.rpy'):
+        _, reason = _crop(values.get(name), name)
+        if reason:
+            return reason
+    if values.get('input_timeout_s', 0) > values.get('input_error_timeout_s', math.inf):
+        return (f'input_timeout_s ({values["input_timeout_s"]}) must be <= '
+                f'input_error_timeout_s ({values["input_error_timeout_s"]})')
+    child = values.get('calibration.child_frame', '')
+    if values.get('tf_child_frame') and values.get('tf_child_frame') == child:
+        return (f'tf_child_frame must differ from calibration.child_frame ({child!r}); leave '
+                'it empty to broadcast calibration.child_frame itself')
+    if 'min_inliers' in values:
+        try:
+            acceptance_config(values, AcceptanceConfig())
+        except ConfigError as error:
+            return str(error)
     if values.get('min_input_points', 0) > values.get('max_input_points', math.inf):
         return (f'min_input_points ({values["min_input_points"]}) must be <= max_input_points '
                 f'({values["max_input_points"]})')
@@ -256,11 +345,37 @@ def preprocess_config(values: Mapping[str, Any], side: str, base: Any) -> Any:
                    max_points=int(values[f'{side}.max_points']))
 
 
+def acceptance_config(values: Mapping[str, Any], base: AcceptanceConfig) -> AcceptanceConfig:
+    """``base`` with the node's acceptance parameters applied (raises ConfigError)."""
+    return replace(base, **{name: values[name] for name in ACCEPTANCE_FIELDS})
+
+
 def registration_config(values: Mapping[str, Any], base: Any) -> Any:
-    """The RegistrationConfig ``base`` with seed and per-sensor preprocessing from ``values``."""
+    """The RegistrationConfig ``base`` with seed, acceptance and per-sensor preprocessing from
+    ``values``."""
     return replace(base, seed=int(values['seed']),
+                   acceptance=acceptance_config(values, base.acceptance),
                    source_preprocess=preprocess_config(values, 'source', base.source_preprocess),
                    target_preprocess=preprocess_config(values, 'target', base.target_preprocess))
+
+
+def declare_all(node: Any) -> tuple[dict[str, Any], str, RegistrationConfig]:
+    """Declare every parameter on ``node``: (values, resolved preset, RegistrationConfig).
+
+    The per-sensor specs take their defaults from the preset, so they are declared once the
+    preset is known. Raises ValueError naming the inconsistent parameter.
+    """
+    values = declare(node, GENERAL_SPECS)
+    reason = validate(values)
+    if reason:
+        raise ValueError(reason)
+    preset, base = base_config(values['preset'])
+    values.update(declare(node, preprocess_specs('source', base.source_preprocess)
+                          + preprocess_specs('target', base.target_preprocess)))
+    reason = validate(values)
+    if reason:
+        raise ValueError(reason)
+    return values, preset, registration_config(values, base)
 
 
 def describe(values: Mapping[str, Any], config: Any) -> list[str]:

@@ -1,83 +1,85 @@
-"""The vrhcf registration node: `ros2 run vrhcf_ros register_node`.
+"""The vrhcf registration node: `ros2 run vrhcf_ros register_node` (README: "ROS 2 node").
 
-Pairs two PointCloud2 streams (``source/points``, ``target/points``) by stamp, registers each pair
-with the VRHCF pipeline in a worker thread and publishes T_target_source:
+Pairs ``source/points`` and ``target/points`` (PointCloud2) by stamp, registers each pair in a
+worker thread and publishes what the registrar accepted (its acceptance, configured by the
+min_* parameters, is the one gate; the node adds only the prior):
 
-- ``~/transform`` geometry_msgs/TransformStamped (reliable, transient local, depth 1): header
-  frame = the target cloud's frame, child frame = the source cloud's frame, stamp = the source
-  cloud's stamp; only results that pass the quality gate are published;
-- ``~/correspondences`` visualization_msgs/MarkerArray of the accepted result's correspondences,
-  source ends moved into the target frame (inliers short and green, outliers red);
-- ``~/aligned_points`` (optional) the source cloud moved into the target frame;
-- ``~/calibration`` geometry_msgs/PoseWithCovarianceStamped, the running calibrated extrinsic and
-  the covariance of its mean (calibrate mode);
-- ``/tf`` through tf2_ros when it is importable and ``publish_tf`` is set;
-- ``/diagnostics`` at ``diagnostics_period_s`` (vrhcf_ros.status builds it).
+- ``~/transform`` TransformStamped T_target_source (transient local): header frame = the target
+  cloud's frame, child = the source cloud's frame, stamp = the source cloud's; in calibrate mode
+  the running calibration; ``~/calibration`` that calibration with the covariance of its mean;
+- ``~/pose`` PoseWithCovarianceStamped: the result stated in calibration.parent_frame /
+  child_frame, fixed-axis covariance (robot_localization's convention);
+- ``~/correspondences`` markers, ``~/aligned_points`` (optional);
+- tf (vrhcf_ros.publication, vrhcf_ros.tf_tree): /tf_static in calibrate mode, /tf to a distinct
+  frame otherwise, never an edge that gives a frame a second parent;
+- ``/diagnostics``: registration, one topic status per input, tf (vrhcf_ros.status).
 
-Services (std_srvs/Trigger): ``~/register`` registers the latest pair now and answers with a
-summary; ``~/save_calibration`` writes the calibration (YAML + URDF joint);
-``~/reset_calibration`` forgets the accumulated samples.
-
-Parameters (vrhcf_ros.params) are validated in the on-set callback and applied in the post-set
-callback, as the ros2 demos do. Input checks live in vrhcf_ros.inputs, the registrar's shape in
-vrhcf_ros.estimator.
-
-Threading: cloud callbacks (one mutually exclusive group: the pairer is not thread safe),
-services and the diagnostics timer run in a MultiThreadedExecutor; registration runs in the
-worker thread, which publishes its results itself through vrhcf_ros.outputs, which refuses once
-shutdown has begun, so nothing leaves the node after that.
+Services (std_srvs/Trigger): ``~/register``, ``~/save_calibration``, ``~/reset_calibration``.
+Parameters (vrhcf_ros.params) are validated in the on-set and applied in the post-set callback.
+Threading: cloud callbacks in one mutually exclusive group (the pairer is not thread safe),
+services and the diagnostics timer in a MultiThreadedExecutor, registration in the worker
+thread; every publish goes through vrhcf_ros.outputs, which refuses once shutdown has begun.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-import os
-import sys
 import threading
 import time
 import traceback
 from typing import Any, Optional
 
-from geometry_msgs.msg import TransformStamped
 from rcl_interfaces.msg import SetParametersResult
-import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
-from msg_adapters import (
-    NS_PER_S,
-    matrix_to_transform_stamped,
-)
+from msg_adapters import NS_PER_S
 from vrhcf_core.calibration import ExtrinsicCalibrator
 from vrhcf_core.preprocess import InputError
 from vrhcf_ros import params as node_params
+from vrhcf_ros import spin
 from vrhcf_ros.estimator import (
     CalibrationSession,
     Estimator,
     RegistrarFactory,
     RegistrarLike,
-    check_quality,
 )
-from vrhcf_ros.inputs import Cloud, InputLimits, InputRejected, StreamMonitor, validate_cloud
-from vrhcf_ros.outputs import Outputs, pose_with_covariance
+from vrhcf_ros.inputs import (
+    Cloud,
+    InputLimits,
+    InputRejected,
+    StreamMonitor,
+    header_delay_s,
+    incompatible_qos_text,
+    validate_cloud,
+)
+from vrhcf_ros.lifecycle import CalibrationLifecycle
+from vrhcf_ros.outputs import Outputs, TfBroadcaster, TFMessage
 from vrhcf_ros.pairing import ApproximateTimePairer, Pair
+from vrhcf_ros.publication import Publication
 from vrhcf_ros.qos import input_qos
-from vrhcf_ros.status import RegistrationStats, registration_status
+from vrhcf_ros.status import (
+    RegistrationStats,
+    StatusFields,
+    StreamLimits,
+    TfSnapshot,
+    registration_status,
+    stream_status,
+    tf_status,
+)
+from vrhcf_ros.tf_tree import Tf2Tree, TfOutput, TfSink, TfTree
 from vrhcf_ros.throttle import Throttle
 from vrhcf_ros.worker import LatestWinsWorker, Replies, Reply
 
 try:  # a real ROS install has tf2_ros; the PyPI wheels do not
-    from tf2_ros import TransformBroadcaster
+    from tf2_ros import Buffer, TransformListener
 except ImportError:  # pragma: no cover - depends on the installation
-    TransformBroadcaster = None
+    Buffer = TransformListener = None
 
-__all__ = ['NODE_NAME', 'RegisterNode', 'StartupError', 'check_quality', 'main']
+__all__ = ['NODE_NAME', 'RegisterNode', 'StartupError', 'main']
 
 NODE_NAME = 'vrhcf_register'
 SOURCE, TARGET = 'source', 'target'
@@ -106,15 +108,22 @@ class RegisterNode(Node):
     def __init__(self, node_name: str = NODE_NAME, *, namespace: Optional[str] = None,
                  context: Any = None, cli_args: Optional[list[str]] = None,
                  parameter_overrides: Optional[list[Parameter]] = None,
-                 registrar_factory: Optional[RegistrarFactory] = None) -> None:
+                 registrar_factory: Optional[RegistrarFactory] = None,
+                 tf_tree: Optional[TfTree] = None, tf_sink: Optional[TfSink] = None) -> None:
+        """``tf_tree`` / ``tf_sink``: where tf is read and written; by default a tf2_ros
+        Buffer and this node's TfBroadcaster when tf2_ros / tf2_msgs are importable."""
         super().__init__(node_name, namespace=namespace, context=context, cli_args=cli_args,
                          parameter_overrides=parameter_overrides)
         self._stats_lock = threading.Lock()
         self._stats = RegistrationStats()
         self._latest_pair: Optional[Pair] = None
         self._replies = Replies()
+        self._started_s = time.monotonic()
 
-        self._values = self._declare_parameters()
+        try:
+            self._values, self._preset, self._config = node_params.declare_all(self)
+        except ValueError as error:
+            raise StartupError(f'invalid parameters: {error}') from error
         self._throttle = Throttle(self.get_logger(), self._values['warn_period_s'])
         self._calibration = CalibrationSession(
             ExtrinsicCalibrator(**node_params.calibrator_kwargs(self._values)))
@@ -138,7 +147,8 @@ class RegisterNode(Node):
         self._stats.preset, self._stats.device = self._preset, self._device
         load_s = time.monotonic() - started
 
-        self._create_interfaces()
+        self._create_interfaces(tf_tree, tf_sink)
+        self._lifecycle.restore(self._values, self.get_clock().now().to_msg())
         self._worker: LatestWinsWorker[_Job] = LatestWinsWorker(
             self._process_job, name='vrhcf-registration', on_error=self._on_worker_error,
             on_drop=self._on_job_dropped)
@@ -151,25 +161,7 @@ class RegisterNode(Node):
 
     # ------------------------------------------------------------------ setup
 
-    def _declare_parameters(self) -> dict[str, Any]:
-        values = node_params.declare(self, node_params.GENERAL_SPECS)
-        reason = node_params.validate(values)
-        if reason:
-            raise StartupError(f'invalid parameters: {reason}')
-        self._preset, base = node_params.base_config(values['preset'])
-        specs = (node_params.preprocess_specs(SOURCE, base.source_preprocess)
-                 + node_params.preprocess_specs(TARGET, base.target_preprocess))
-        values.update(node_params.declare(self, specs))
-        reason = node_params.validate(values)
-        if reason:
-            raise StartupError(f'invalid parameters: {reason}')
-        try:
-            self._config = node_params.registration_config(values, base)
-        except ValueError as error:
-            raise StartupError(f'invalid preprocessing parameters: {error}') from error
-        return values
-
-    def _create_interfaces(self) -> None:
+    def _create_interfaces(self, tf_tree: Optional[TfTree], tf_sink: Optional[TfSink]) -> None:
         values = self._values
         qos = input_qos(reliable=values['reliable_input'], depth=values['input_queue_depth'])
         input_group = MutuallyExclusiveCallbackGroup()
@@ -183,11 +175,19 @@ class RegisterNode(Node):
                 callback_group=input_group, event_callbacks=events)
         self._streams = {side: StreamMonitor(self._subscriptions_by_side[side].topic_name)
                          for side in (SOURCE, TARGET)}
+        self._hardware_id = f'{self._streams[SOURCE].topic}+{self._streams[TARGET].topic}'
 
         self.outputs = Outputs(self, self._throttle)
-        self._tf_broadcaster = None
-        if TransformBroadcaster is not None:
-            self._tf_broadcaster = TransformBroadcaster(self)
+        if tf_tree is None and Buffer is not None:
+            self._tf_buffer = Buffer()
+            self._tf_listener = TransformListener(self._tf_buffer, self)
+            tf_tree = Tf2Tree(self._tf_buffer)
+        if tf_sink is None and TFMessage is not None:
+            tf_sink = TfBroadcaster(self, self.outputs)
+        self._publication = Publication(self.outputs, TfOutput(tf_tree, tf_sink),
+                                        self._throttle)
+        self._lifecycle = CalibrationLifecycle(self._estimator, self._calibration,
+                                               self._publication, self.get_logger())
         service_group = ReentrantCallbackGroup()
         for name, callback in (('~/register', self._on_register),
                                ('~/save_calibration', self._on_save_calibration),
@@ -197,16 +197,13 @@ class RegisterNode(Node):
                           callback_group=MutuallyExclusiveCallbackGroup())
 
     def _log_configuration(self, load_s: float) -> None:
-        values = self._values
-        for line in node_params.describe(values, self._config):
+        tf_state = self._publication.tf.available or 'on' if self._values['publish_tf'] else 'off'
+        for line in node_params.describe(self._values, self._config) + [
+                f'ready: preset={self._preset}, device={self._device}, mode='
+                f'{self._values["mode"]}, inputs {self._streams[SOURCE].topic} and '
+                f'{self._streams[TARGET].topic}, tf {tf_state}, registrar created in '
+                f'{load_s:.2f} s']:
             self.get_logger().info(line)
-        qos = 'reliable' if values['reliable_input'] else 'best effort (sensor data)'
-        tf_state = 'on' if self._tf_broadcaster is not None and values['publish_tf'] else (
-            'off' if self._tf_broadcaster is not None else 'unavailable (tf2_ros not importable)')
-        self.get_logger().info(
-            f'ready: preset={self._preset}, device={self._device}, mode={values["mode"]}, '
-            f'inputs {self._streams[SOURCE].topic} and {self._streams[TARGET].topic} ({qos}), '
-            f'/tf {tf_state}, registrar created in {load_s:.2f} s')
 
     # ------------------------------------------------------------------ parameters
 
@@ -226,6 +223,9 @@ class RegisterNode(Node):
         self._pairer.sync_slop_s = changed['sync_slop']
         self._throttle.period_s = changed['warn_period_s']
         self._calibration.configure(**node_params.calibrator_kwargs(changed))
+        if any(p.name in node_params.ACCEPTANCE_FIELDS for p in parameters):
+            self._config = node_params.registration_config(changed, self._config)
+            self._registrar.set_acceptance(self._config.acceptance)  # the one gate
         if changed['mode'] != previous_mode and changed['mode'] == 'calibrate':
             self._calibration.reset()  # a new calibration run starts from scratch
         if changed['mode'] != previous_mode:
@@ -239,7 +239,8 @@ class RegisterNode(Node):
             received_s = time.monotonic()
             with self._stats_lock:
                 self._streams[side].tick(
-                    received_s, sequence=(info or {}).get('publication_sequence_number'))
+                    received_s, delay_s=header_delay_s(msg, now_ns),
+                    sequence=(info or {}).get('publication_sequence_number'))
             if self.outputs.closed:
                 return
             cloud = validate_cloud(msg, InputLimits.from_values(self._values), now_ns=now_ns,
@@ -267,13 +268,8 @@ class RegisterNode(Node):
         try:
             with self._stats_lock:
                 self._stats.incompatible_qos[side] += 1
-            policy = getattr(info, 'last_policy_kind', '?')
-            self._throttle.warn(
-                f'qos.{side}',
-                f'a publisher on {self._streams[side].topic} offers QoS incompatible with this '
-                f'subscription ({getattr(policy, "name", policy)}, total '
-                f'{getattr(info, "total_count", "?")}): its clouds will not arrive; set '
-                'reliable_input to match or change the publisher', error=True)
+            self._throttle.warn(f'qos.{side}', incompatible_qos_text(
+                self._streams[side].topic, info), error=True)
         except Exception as error:  # never raise into the executor
             self.get_logger().error(f'incompatible-QoS handler failed: {error!r}')
 
@@ -281,6 +277,7 @@ class RegisterNode(Node):
         with self._stats_lock:
             self._stats.pairs += 1
         self._latest_pair = pair
+        self._hardware_id = f'{pair.source.frame_id}+{pair.target.frame_id}'  # the sensor pair
         if self._values['mode'] in ('continuous', 'calibrate'):
             self._worker.submit(_Job(pair))
 
@@ -308,9 +305,9 @@ class RegisterNode(Node):
             self.get_logger().info(f'registrar warmed up in {time.monotonic() - started:.2f} s')
             return
         try:
-            message = self._register(job.pair)
+            success, message = self._register(job.pair)
             if job.reply is not None:
-                job.reply.set(*message)
+                job.reply.set(success, message)
         except Exception as error:
             if job.reply is not None:
                 job.reply.set(False, f'registration failed: {type(error).__name__}: {error}')
@@ -324,6 +321,7 @@ class RegisterNode(Node):
         if self.outputs.closed:
             return False, 'node is shutting down'
         source, target = pair.source, pair.target
+        self._lifecycle.ensure_prior(target.frame_id, source.frame_id, self._values)
         try:
             outcome = self._estimator.register(source, target, self._values)
         except InputError as error:
@@ -340,37 +338,18 @@ class RegisterNode(Node):
                                 f'gate ({outcome.text}); keeping the last good transform')
             return False, f'rejected by the quality gate: {outcome.text} ({outcome.summary})'
 
-        values = self._values
-        calibration_text = ''
-        estimate = outcome.estimate
-        if estimate is not None:
-            self.outputs.publish(self.outputs.calibration_pub, pose_with_covariance(
-                estimate.transformation, estimate.covariance, target.frame_id, source.stamp))
-            calibration_text = (f'; calibration {estimate.num_inliers}/{estimate.num_samples} '
-                                f'samples, spread {estimate.rotation_spread_deg:.2f} deg / '
-                                f'{estimate.translation_spread_m:.3f} m, '
-                                f'converged={estimate.converged}')
-        if not self.outputs.transform(outcome.T_published, target.frame_id, source.frame_id,
-                                      source.stamp):
+        if not self._publication.accepted(outcome, source, target, self._values):
             return False, 'node is shutting down'
-        if self._tf_broadcaster is not None and values['publish_tf']:
-            self._send_tf(matrix_to_transform_stamped(outcome.T_published, target.frame_id,
-                                                      source.frame_id, source.stamp))
         latency_s = (self.get_clock().now().nanoseconds - source.stamp_ns) / NS_PER_S
         with self._stats_lock:
             self._stats.record_published(latency_s, time.monotonic())
-        self.outputs.visuals(source, target, outcome.T_measured, outcome.result,
-                             max_lines=int(values['max_marker_lines']),
-                             aligned=values['publish_aligned_points'])
+        estimate, text = outcome.estimate, ''
+        if estimate is not None:
+            text = (f'; calibration {estimate.num_inliers}/{estimate.num_samples} samples, '
+                    f'spread {estimate.rotation_spread_deg:.2f} deg / '
+                    f'{estimate.translation_spread_m:.3f} m, converged={estimate.converged}')
         return True, (f'published {target.frame_id} <- {source.frame_id}: {outcome.summary}, '
-                      f'latency {latency_s:.2f} s{calibration_text}')
-
-    def _send_tf(self, transform: TransformStamped) -> None:
-        try:
-            if not self.outputs.closed:
-                self._tf_broadcaster.sendTransform(transform)
-        except Exception as error:  # a TF failure must not stop the node
-            self._throttle.warn('tf', f'cannot broadcast on /tf: {error!r}')
+                      f'latency {latency_s:.2f} s{text}')
 
     # ------------------------------------------------------------------ services
 
@@ -398,10 +377,8 @@ class RegisterNode(Node):
     def _on_save_calibration(self, request: Trigger.Request, response: Trigger.Response
                              ) -> Trigger.Response:
         try:
-            response.success, response.message = self._calibration.save(
-                self._values['calibration_file'])
-            if response.success:
-                self.get_logger().info(response.message)
+            response.success, response.message = self._lifecycle.save(self._values)
+            self.get_logger().info(response.message)
         except Exception as error:
             response.success, response.message = False, f'cannot save the calibration: {error}'
         return response
@@ -430,20 +407,50 @@ class RegisterNode(Node):
                 target_lost_in_transport=streams[TARGET].lost_in_transport,
                 unpaired_dropped=self._pairer.stats.pruned,
                 time_jumps=self._pairer.stats.time_jumps, busy=self._worker.busy,
-                calibration=self._calibration.estimate)
+                calibration=self._calibration.estimate, uptime_s=now_s - self._started_s,
+                max_time_without_accept_s=self._values['max_time_without_accept_s'],
+                prior=self._prior_text())
+
+    def _prior_text(self) -> str:
+        pair = self._latest_pair
+        if pair is None:
+            return 'none'
+        return self._lifecycle.prior_description(pair.target.frame_id, pair.source.frame_id,
+                                                 self._values)
 
     def diagnostics_values(self) -> tuple[int, str, dict[str, Any]]:
         """(level, message, key values) of the registration task now."""
-        status = registration_status('registration', self._snapshot(time.monotonic()),
-                                     hardware_id=self._device)
+        status = self.diagnostics()[0]
         return status.level, status.message, status.values
+
+    def diagnostics(self) -> list[StatusFields]:
+        """Every status of /diagnostics now: registration, one per input stream, tf."""
+        now_s, name, hardware_id, values = (time.monotonic(), self.get_name(),
+                                            self._hardware_id, self._values)
+        statuses = [registration_status(f'{name}: registration', self._snapshot(now_s),
+                                        hardware_id=hardware_id)]
+        for side in (SOURCE, TARGET):
+            limits = StreamLimits(values['input_timeout_s'], values['input_error_timeout_s'],
+                                  values[f'{side}.min_rate_hz'], values['input_max_delay_s'])
+            with self._stats_lock:
+                snapshot = self._streams[side].snapshot(now_s)
+            statuses.append(stream_status(f'{name}: {snapshot.topic} topic status', snapshot,
+                                          limits, uptime_s=now_s - self._started_s,
+                                          hardware_id=hardware_id))
+        tf = self._publication.tf
+        statuses.append(tf_status(f'{name}: tf', TfSnapshot(
+            enabled=values['publish_tf'], unavailable=tf.available,
+            edges=[f'{parent} -> {child}' for parent, child in tf.owned], sent=tf.sent,
+            error=self._publication.tf_error, conflicts=tf.conflicts()),
+            hardware_id=hardware_id))
+        return statuses
 
     def _publish_diagnostics(self) -> None:
         try:
-            status = registration_status(f'{self.get_name()}: registration',
-                                         self._snapshot(time.monotonic()),
-                                         hardware_id=self._device)
-            self.outputs.diagnostics([status], self.get_clock().now())
+            now = self.get_clock().now()
+            self._lifecycle.flush(self._values, time.monotonic() - self._started_s,
+                                  now.nanoseconds)
+            self.outputs.diagnostics(self.diagnostics(), now)
         except Exception as error:  # never raise into the executor
             self._throttle.warn('diagnostics', f'cannot publish diagnostics: {error!r}')
 
@@ -482,45 +489,8 @@ class RegisterNode(Node):
 def main(args: Optional[list[str]] = None, *,
          registrar_factory: Optional[RegistrarFactory] = None) -> int:
     """Run the node until SIGINT/SIGTERM; returns the process exit status."""
-    # rclpy's default signal handlers turn SIGINT and SIGTERM into a context shutdown, which
-    # ends spin() cleanly; KeyboardInterrupt is still caught for a signal during start-up.
-    rclpy.init(args=args)
-    node: Optional[RegisterNode] = None
-    executor: Optional[MultiThreadedExecutor] = None
-    status = 0
-    try:
-        node = RegisterNode(registrar_factory=registrar_factory)
-        executor = MultiThreadedExecutor(num_threads=4)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (StartupError, ParameterException) as error:
-        if rclpy.ok():
-            get_logger(NODE_NAME).fatal(str(error))
-            status = 1
-    except Exception:
-        # A signal can shut the context down while spin() builds its wait set (RCLError:
-        # context is not valid); that is a normal shutdown. Anything else is a real failure.
-        if rclpy.ok():
-            get_logger(NODE_NAME).fatal('node failed:\n' + traceback.format_exc())
-            status = 1
-    finally:
-        if node is not None:
-            node.begin_shutdown()
-        if executor is not None:
-            executor.shutdown(timeout_sec=2.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    if node is not None and node.registration_in_flight:
-        # The worker is still inside native code (torch, Open3D, numpy). Letting the
-        # interpreter finalize under it runs C++ static destructors beneath a live thread,
-        # which aborts the process; the ROS side is already shut down, so leave at once.
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(status)
-    return status
+    return spin.run(lambda: RegisterNode(registrar_factory=registrar_factory), name=NODE_NAME,
+                    args=args, startup_errors=(StartupError,))
 
 
 if __name__ == '__main__':

@@ -78,11 +78,15 @@ class RegistrationStats:
     last_latency_s: float = math.nan
     last_registration_s: float = math.nan
     last_fitness: float = math.nan
+    last_confidence: float = math.nan
     last_inliers: int = 0
     last_correspondences: int = 0
     last_inlier_ratio: float = math.nan
     last_accepted_s: float = math.nan  # monotonic; nan before the first accepted transform
     since_accepted_s: float = math.nan
+    uptime_s: float = 0.0
+    max_time_without_accept_s: float = 0.0  # 0 = no "no transform accepted for N s" warning
+    prior: str = 'none'  # where the prior comes from
     calibration: Optional[CalibrationEstimate] = None
 
     def record(self, outcome: Any) -> None:
@@ -91,6 +95,7 @@ class RegistrationStats:
         self.registered += 1
         self.last_registration_s = outcome.duration_s
         self.last_fitness = float(result.fitness)
+        self.last_confidence = float(getattr(result, 'confidence', math.nan))
         self.last_inliers = int(result.num_inliers)
         self.last_correspondences = int(result.num_correspondences)
         self.last_inlier_ratio = (self.last_inliers / self.last_correspondences
@@ -131,7 +136,8 @@ def registration_status(name: str, snapshot: RegistrationStats, *,
         'rejected_total': sum(s.rejected.values()),
         'quality_rejected_total': sum(s.quality_rejects.values()),
         'last_latency_s': s.last_latency_s, 'last_registration_s': s.last_registration_s,
-        'last_fitness': s.last_fitness, 'last_inliers': s.last_inliers,
+        'last_fitness': s.last_fitness, 'last_confidence': s.last_confidence,
+        'last_inliers': s.last_inliers,
         'last_correspondences': s.last_correspondences,
         'last_inlier_ratio': s.last_inlier_ratio, 'busy': s.busy,
     }
@@ -140,6 +146,7 @@ def registration_status(name: str, snapshot: RegistrationStats, *,
         for key in sorted(counts):
             values[f'{prefix}.{key}'] = counts[key]
     values['last_error'] = s.last_error
+    values['prior'] = s.prior
     estimate = s.calibration
     if s.mode == 'calibrate' or estimate is not None:
         values.update(calibration_values(estimate))
@@ -166,11 +173,17 @@ def registration_status(name: str, snapshot: RegistrationStats, *,
         parts.append(f'last {s.consecutive_rejects} result(s) rejected ({s.last_reject_text}); '
                      f'{keep}')
     elif s.accepted:
-        parts.append(f'last transform accepted {s.since_accepted_s:.1f} s ago (fitness '
-                     f'{s.last_fitness:.3f}, {s.last_inliers} inliers, '
+        parts.append(f'last transform accepted {s.since_accepted_s:.1f} s ago (confidence '
+                     f'{s.last_confidence:.2f}, fitness {s.last_fitness:.3f}, {s.last_inliers} '
+                     'inliers, '
                      f'{s.last_registration_s:.2f} s)')
     elif s.mode == 'on_demand' and s.pairs:
         parts.append('on_demand: call ~/register to register the latest pair')
+    silent_s = s.since_accepted_s if s.accepted else s.uptime_s
+    if (s.mode != 'on_demand' and s.pairs and s.max_time_without_accept_s > 0.0
+            and silent_s > s.max_time_without_accept_s):
+        level = max(level, WARN)
+        parts.append(f'no transform accepted for {silent_s:.0f} s')
     if estimate is not None:
         parts.append('calibration converged' if estimate.converged
                      else f'calibrating ({estimate.num_inliers} samples)')
@@ -231,3 +244,33 @@ def stream_status(name: str, snapshot: StreamSnapshot, limits: StreamLimits, *,
     if not parts:
         parts.append('Desired frequency met' if limits.min_rate_hz > 0.0 else 'Receiving data')
     return StatusFields(name, level, ' '.join(parts), values, hardware_id)
+
+
+@dataclass(frozen=True)
+class TfSnapshot:
+    """The tf output as diagnostics sees it."""
+
+    enabled: bool  # publish_tf
+    unavailable: str  # '' or why nothing can go on tf here
+    edges: list[str]  # 'parent -> child' of this node's broadcast edges
+    sent: int
+    error: str  # the last refusal ('' after a successful broadcast)
+    conflicts: list[str]  # our edges whose child tf now gives another parent
+
+
+def tf_status(name: str, snapshot: TfSnapshot, *, hardware_id: str) -> StatusFields:
+    s = snapshot
+    values: dict[str, Any] = {'publish_tf': s.enabled, 'edges': ', '.join(s.edges),
+                              'transforms_sent': s.sent, 'last_error': s.error}
+    if not s.enabled:
+        return StatusFields(name, OK, 'off (publish_tf is false)', values, hardware_id)
+    if s.unavailable:
+        return StatusFields(name, WARN, f'unavailable: {s.unavailable}', values, hardware_id)
+    if s.conflicts:
+        return StatusFields(name, ERROR, 'second parent: ' + '; '.join(s.conflicts), values,
+                            hardware_id)
+    if s.error:
+        return StatusFields(name, ERROR, f'refused: {s.error}', values, hardware_id)
+    if s.edges:
+        return StatusFields(name, OK, f'broadcasting {", ".join(s.edges)}', values, hardware_id)
+    return StatusFields(name, OK, 'nothing to broadcast yet', values, hardware_id)

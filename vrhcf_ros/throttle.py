@@ -28,4 +28,8 @@ class Throttle:
             suppressed = self._suppressed.pop(key, 0)
         if suppressed:
             text += f' ({suppressed} more like this since the last warning)'
-        (self._logger.error if error else self._logger.warning)(text)
+        # Two call sites: rclpy's logger refuses a second severity from one line.
+        if error:
+            self._logger.error(text)
+        else:
+            self._logger.warning(text)

@@ -101,9 +101,12 @@ def test_calibrate_mode_converges_and_saves(rng, tmp_path):
 
     registrar = GroundTruthRegistrar(T_TARGET_SOURCE, noise=noise)
     path = tmp_path / 'rig' / 'extrinsic.yaml'
+    # The gate around the running calibration is off: the calibrator's own outlier rejection
+    # is under test here (test_converged_calibration_gates_new_results has the gate).
     parameters = {'mode': 'calibrate', 'warmup': False, 'calibration_file': str(path),
                   'calibration.min_samples': 8, 'calibration.rotation_tolerance_deg': 0.3,
-                  'calibration.translation_tolerance_m': 0.005}
+                  'calibration.translation_tolerance_m': 0.005, 'prior.max_deviation_deg': 0.0,
+                  'prior.max_deviation_m': 0.0}
     factory = factory_for(registrar)
     with running(registrar_factory=factory, parameters=parameters) as (under_test, peer):
         source_pub, target_pub, transforms = setup_io(peer, under_test)
@@ -148,6 +151,27 @@ def test_calibrate_mode_converges_and_saves(rng, tmp_path):
 
         response = peer.call(Trigger, f'{NODE}/reset_calibration')
         assert response.success and 'forgot 24' in response.message
+
+
+def test_converged_calibration_gates_new_results(rng):
+    registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
+    parameters = {'mode': 'calibrate', 'warmup': False, 'calibration.min_samples': 3}
+    with running(registrar_factory=factory_for(registrar),
+                 parameters=parameters) as (under_test, peer):
+        source_pub, target_pub, transforms = setup_io(peer, under_test)
+        source, target = small_clouds(rng)
+        for index in range(3):
+            publish_pair(peer, source_pub, target_pub, source, target)
+            assert peer.wait_for(lambda n=index + 1: len(transforms) >= n, 15.0)
+        values = under_test.node.diagnostics_values()[2]
+        assert values['calibration_converged'] is True and values['prior'] == 'calibration'
+        registrar.noise = lambda: make_T([0.0, 0.3, 0.0], [0.0, 0.0, 0.2])  # 17 deg off
+        publish_pair(peer, source_pub, target_pub, source, target)
+        assert peer.wait_for(lambda: under_test.node.diagnostics_values()[2][
+            'pairs_registered'] == 4, 15.0)
+        values = under_test.node.diagnostics_values()[2]
+        assert values['quality_rejected.prior_deviation'] == 1
+        assert values['calibration_samples'] == 3 and len(transforms) == 3
 
 
 def test_stale_input_counts_and_every_output_has_a_source_stamp(rng):

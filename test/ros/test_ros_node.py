@@ -33,24 +33,30 @@ from sensor_msgs.msg import PointCloud2, PointField
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msg_adapters import transform_to_matrix
-from vrhcf_ros.register_node import check_quality
+from vrhcf_core.config import AcceptanceConfig
+from vrhcf_ros import params
+from vrhcf_ros.estimator import verdict
 
 pytestmark = pytest.mark.ros
 
 
-def test_check_quality_reasons():
+def test_node_defaults_are_the_library_acceptance():
+    defaults = {spec.name: spec.default for spec in params.GENERAL_SPECS}
+    library = AcceptanceConfig()
+    assert 'min_fitness' not in defaults
+    for name in params.ACCEPTANCE_FIELDS:
+        assert defaults[name] == getattr(library, name), name
+
+
+def test_only_non_quality_checks_in_the_node():
     registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
     result = registrar.register(np.zeros((100, 3), np.float32), None)
-    gate = dict(min_inliers=10, min_inlier_ratio=0.1, min_fitness=0.5)
-    assert check_quality(result, **gate) == ('', '')
-    assert check_quality(result, **{**gate, 'min_inliers': 81})[0] == 'min_inliers'
-    assert check_quality(result, **{**gate, 'min_inlier_ratio': 0.81})[0] == 'min_inlier_ratio'
-    assert check_quality(result, **{**gate, 'min_fitness': 0.95})[0] == 'min_fitness'
-    result.converged = False
-    assert check_quality(result, **gate)[0] == 'not_converged'
-    result.converged = True
+    assert verdict(result) == ('', '')
+    registrar.confidence = 0.2  # below the library's min_confidence 0.5
+    assert verdict(registrar.register(np.zeros((100, 3), np.float32), None))[0] == \
+        'min_confidence'
     result.transformation = np.diag([2.0, 1.0, 1.0, 1.0])
-    assert check_quality(result, **gate)[0] == 'invalid_transform'
+    assert verdict(result)[0] == 'invalid_transform'
 
 
 def test_transform_markers_diagnostics(rng):
@@ -97,11 +103,12 @@ def test_transform_markers_diagnostics(rng):
         values = diagnostics_values(array)
         assert status.level == DiagnosticStatus.OK, status.message
         assert status.name.startswith('vrhcf_register')
-        assert status.hardware_id == 'cpu'
+        assert status.hardware_id == f'{SOURCE_FRAME}+{TARGET_FRAME}'
+        assert values['device'] == 'cpu'
         assert 'accepted' in status.message
         for key in ('source_rate_hz', 'target_rate_hz', 'pairs', 'pairs_dropped_stale',
-                    'last_latency_s', 'last_fitness', 'last_inliers', 'device', 'mode',
-                    'rejected_total', 'quality_rejected_total'):
+                    'last_latency_s', 'last_fitness', 'last_confidence', 'last_inliers',
+                    'device', 'mode', 'rejected_total', 'quality_rejected_total'):
             assert key in values, key
         assert values['last_inliers'] == '80' and float(values['last_fitness']) == 0.9
         assert 0.0 <= float(values['last_latency_s']) < 10.0
@@ -110,18 +117,18 @@ def test_transform_markers_diagnostics(rng):
 def test_quality_gate_keeps_last_good_transform(rng):
     registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
     with running(registrar_factory=factory_for(registrar),
-                 parameters={'min_fitness': 0.5}) as (under_test, peer):
+                 parameters={'min_confidence': 0.5}) as (under_test, peer):
         source_pub, target_pub, transforms = setup_io(peer, under_test)
         diagnostics = peer.collect(DiagnosticArray, '/diagnostics')
         source, target = small_clouds(rng)
         good_stamp = publish_pair(peer, source_pub, target_pub, source, target)
         assert peer.wait_for(lambda: len(transforms) == 1, 15.0)
 
-        registrar.fitness = 0.1  # below min_fitness
+        registrar.confidence = 0.1  # below min_confidence
         registrar.T = np.eye(4)
         publish_pair(peer, source_pub, target_pub, source, target)
         assert peer.wait_for(lambda: registrar.calls >= 2, 10.0)
-        registrar.fitness, registrar.pose_failed = 0.9, True
+        registrar.confidence, registrar.pose_failed = 0.9, True
         publish_pair(peer, source_pub, target_pub, source, target)
 
         def rejected_twice():
@@ -132,8 +139,8 @@ def test_quality_gate_keeps_last_good_transform(rng):
         array = [d for d in diagnostics
                  if diagnostics_values(d).get('quality_rejected_total') == '2'][-1]
         values = diagnostics_values(array)
-        assert values['quality_rejected.min_fitness'] == '1'
-        assert values['quality_rejected.not_converged'] == '1'
+        assert values['quality_rejected.min_confidence'] == '1'
+        assert values['quality_rejected.pose_failed'] == '1'
         assert array.status[0].level == DiagnosticStatus.WARN
         assert 'keeping the last good transform' in array.status[0].message
 
@@ -261,7 +268,7 @@ def _check_parameters(captured, under_test, peer):
     assert under_test.node._pairer.sync_slop_s == 0.1
     result = set_remote('mode', 'sideways')
     assert not result.successful and 'mode must be one of' in result.reason
-    result = set_remote('min_fitness', 1.5)
+    result = set_remote('min_confidence', 1.5)
     assert not result.successful and 'out of range' in result.reason
     result = set_remote('preset', 'paper')
     assert not result.successful and 'read-only' in result.reason
@@ -296,3 +303,45 @@ def test_sequence_gaps_count_as_lost_in_transport(rng):
         assert values['source_lost_in_transport'] == 2
         assert values['target_lost_in_transport'] == 0
         assert values['source_received'] == 5
+
+
+def test_lowering_min_parameters_changes_what_is_accepted(rng):
+    """One gate: the node's min_* configure the library's acceptance (Registrar.set_acceptance);
+    the double judges with it exactly as vrhcf_core.Registrar does."""
+    registrar = GroundTruthRegistrar(T_TARGET_SOURCE, confidence=0.4, num_inliers=8)
+    with running(registrar_factory=factory_for(registrar),
+                 parameters={'warmup': False}) as (under_test, peer):
+        source_pub, target_pub, transforms = setup_io(peer, under_test)
+        source, target = small_clouds(rng)
+
+        def registered(count):
+            return peer.wait_for(lambda: under_test.node.diagnostics_values()[2][
+                'pairs_registered'] >= count, 15.0)
+
+        publish_pair(peer, source_pub, target_pub, source, target)
+        assert registered(1)
+        values = under_test.node.diagnostics_values()[2]
+        assert values['quality_rejected.min_inliers'] == 1 and not transforms  # 8 < 10
+
+        def set_remote(name, value):
+            request = SetParameters.Request()
+            request.parameters = [Parameter(name, value=value).to_parameter_msg()]
+            return peer.call(SetParameters, f'{NODE}/set_parameters', request).results[0]
+
+        assert set_remote('min_inliers', 5).successful
+        assert registrar.acceptance.min_inliers == 5
+        publish_pair(peer, source_pub, target_pub, source, target)
+        assert registered(2)
+        values = under_test.node.diagnostics_values()[2]
+        assert values['quality_rejected.min_confidence'] == 1 and not transforms  # 0.4 < 0.5
+
+        assert set_remote('min_confidence', 0.3).successful
+        assert registrar.acceptance.min_confidence == 0.3
+        assert registrar.acceptance.min_inliers == 5  # one change does not undo another
+        stamp = publish_pair(peer, source_pub, target_pub, source, target)
+        assert peer.wait_for(lambda: len(transforms) == 1, 15.0)
+        assert transforms[0].header.stamp == stamp
+
+        result = set_remote('min_inliers', 2)  # the library needs >= 3
+        assert not result.successful and 'min_inliers' in result.reason
+        assert registrar.acceptance.min_inliers == 5

@@ -199,6 +199,8 @@ class GroundTruthRegistrar:
         self.noise = noise
         self.acceptance = acceptance or AcceptanceConfig()
         self.acceptance_history: List[AcceptanceConfig] = []
+        self.config = None  # the RegistrationConfig the node built (set by factory_for)
+        self.confidence_model = None  # set one to let the node try ICP from a prior
         self.device = 'cpu'
         self.calls = 0
         self.started = threading.Event()
@@ -239,6 +241,15 @@ class GroundTruthRegistrar:
             transformation_before_refine=T)
 
 
+def counting_confidence_model():
+    """A confidence model that trusts a pose by its inlier count alone: ~0 with no inliers,
+    0.5 at 20, ~1 from 40 (for tests of a pose scored by vrhcf_core.scoring)."""
+    from vrhcf_core.scoring import ConfidenceModel
+
+    return ConfidenceModel(features=('log_inliers',), mean=(0.0,), scale=(1.0,), coef=(4.0,),
+                           intercept=-4.0 * float(np.log1p(20.0)), provenance={'test': True})
+
+
 def factory_for(registrar: Any, captured: Optional[Dict[str, Any]] = None):
     """A registrar_factory returning ``registrar`` (given the config's acceptance, as the real
     Registrar is) and recording the config it was given."""
@@ -246,8 +257,66 @@ def factory_for(registrar: Any, captured: Optional[Dict[str, Any]] = None):
         if captured is not None:
             captured.update(config=config, device=device, weights=weights)
         registrar.acceptance = config.acceptance
+        registrar.config = config
         return registrar
     return factory
+
+
+# ---------------------------------------------------------------- tf doubles
+
+
+class FakeTfTree:
+    """A tf buffer double: {child: (parent, T_parent_child)} edges, like a URDF-like tree that
+    robot_state_publisher and a camera driver put on tf; `lookup` composes along the tree."""
+
+    def __init__(self, edges: Optional[Dict[str, tuple]] = None) -> None:
+        self._lock = threading.Lock()
+        self.edges: Dict[str, tuple] = dict(edges or {})
+
+    def parents(self) -> Dict[str, str]:
+        with self._lock:
+            return {child: parent for child, (parent, _) in self.edges.items()}
+
+    def _to_root(self, frame: str):
+        T, chain = np.eye(4), [frame]
+        with self._lock:
+            while chain[-1] in self.edges:
+                parent, T_parent_child = self.edges[chain[-1]]
+                T = T_parent_child @ T
+                chain.append(parent)
+        return chain[-1], T  # (root, T_root_frame)
+
+    def lookup(self, target_frame: str, source_frame: str) -> np.ndarray:
+        from vrhcf_ros.tf_tree import TfError
+
+        root_t, T_root_target = self._to_root(target_frame)
+        root_s, T_root_source = self._to_root(source_frame)
+        if root_t != root_s:
+            raise TfError(f'{target_frame} and {source_frame} are not connected')
+        return np.linalg.inv(T_root_target) @ T_root_source
+
+    def set_edge(self, parent: str, child: str, T: np.ndarray) -> None:
+        with self._lock:
+            self.edges[child] = (parent, np.asarray(T, dtype=np.float64))
+
+
+class RecordingTfSink:
+    """A tf broadcaster double that feeds what it sends back into ``tree`` (as the node's own
+    TransformListener would) and records every edge. It FAILS THE TEST on a second parent:
+    an edge whose child already has a different parent in the tree."""
+
+    def __init__(self, tree: FakeTfTree) -> None:
+        self.tree = tree
+        self.sent: List[tuple] = []  # (parent, child, T, stamp_ns, static)
+        self.violations: List[str] = []
+
+    def send(self, parent_frame, child_frame, T_parent_child, stamp_ns, *, static):
+        current = self.tree.parents().get(child_frame)
+        if current is not None and current != parent_frame:
+            self.violations.append(f'{child_frame}: {current} and {parent_frame}')
+        self.sent.append((parent_frame, child_frame, np.array(T_parent_child), stamp_ns,
+                          static))
+        self.tree.set_edge(parent_frame, child_frame, T_parent_child)
 
 
 # ---------------------------------------------------------------- nodes in their own contexts
@@ -334,7 +403,8 @@ class NodeUnderTest:
     """A RegisterNode spun by a MultiThreadedExecutor in its own context and thread."""
 
     def __init__(self, *, parameters: Optional[Dict[str, Any]] = None,
-                 registrar_factory=None, name: str = 'vrhcf_register') -> None:
+                 registrar_factory=None, name: str = 'vrhcf_register', tf_tree=None,
+                 tf_sink=None) -> None:
         from rclpy.parameter import Parameter
 
         from vrhcf_ros.register_node import RegisterNode
@@ -343,7 +413,8 @@ class NodeUnderTest:
         overrides = [Parameter(k, value=v) for k, v in (parameters or {}).items()]
         try:
             self.node = RegisterNode(name, context=self.context, parameter_overrides=overrides,
-                                     registrar_factory=registrar_factory)
+                                     registrar_factory=registrar_factory, tf_tree=tf_tree,
+                                     tf_sink=tf_sink)
         except BaseException:
             self.context.try_shutdown()
             raise
@@ -378,9 +449,17 @@ def running(**kwargs):
         under_test.close()
 
 
-def diagnostics_values(array_msg) -> Dict[str, str]:
-    status = array_msg.status[0]
-    return {kv.key: kv.value for kv in status.values}
+def diagnostics_values(array_msg, task: str = 'registration') -> Dict[str, str]:
+    """Key values of the node's ``task`` status in a DiagnosticArray."""
+    return {kv.key: kv.value for kv in diagnostics_status(array_msg, task).values}
+
+
+def diagnostics_status(array_msg, task: str = 'registration'):
+    """The node's status named '<node>: <task>' in a DiagnosticArray."""
+    for status in array_msg.status:
+        if status.name.endswith(f': {task}'):
+            return status
+    raise KeyError(f'no {task!r} status in {[s.name for s in array_msg.status]}')
 
 
 def ros_env(**extra: str) -> Dict[str, str]:

@@ -1,0 +1,167 @@
+"""The node on tf, through the real middleware: /tf_static after convergence, never a second
+parent, the result stated in the robot's frames, the saved URDF joint in those frames.
+
+tf itself is a double here (the PyPI ROS wheels have neither tf2_ros nor tf2_msgs): a fake
+buffer holding a URDF-like tree, and a sink that feeds the node's edges back into it and fails
+on a second parent. Where tf2_msgs is importable, the last test checks /tf_static on the wire.
+"""
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import numpy as np
+import pytest
+from ros_support import (
+    NODE,
+    SOURCE_FRAME,
+    T_TARGET_SOURCE,
+    TARGET_FRAME,
+    FakeTfTree,
+    GroundTruthRegistrar,
+    RecordingTfSink,
+    diagnostics_status,
+    factory_for,
+    make_T,
+    publish_pair,
+    running,
+    setup_io,
+    small_clouds,
+)
+from std_srvs.srv import Trigger
+
+from msg_adapters import transform_to_matrix
+from vrhcf_core.calibration import load_calibration
+
+pytestmark = pytest.mark.ros
+
+T_CAMLINK_OPTICAL = make_T([-1.2091996, 1.2091996, -1.2091996], [0.0, 0.02, 0.0])
+T_LIDAR_CAMLINK = T_TARGET_SOURCE @ np.linalg.inv(T_CAMLINK_OPTICAL)  # what tf should get
+
+
+def robot_tree():
+    """robot_state_publisher: base_link -> lidar_link; the camera driver: camera_link ->
+    camera_depth_optical_frame; camera_link not attached yet."""
+    return FakeTfTree({TARGET_FRAME: ('base_link', make_T([0, 0, 0.2], [0.3, 0, 0.5])),
+                       SOURCE_FRAME: ('camera_link', T_CAMLINK_OPTICAL)})
+
+
+def calibrate_parameters(tmp_path, **extra):
+    parameters = {'mode': 'calibrate', 'warmup': False, 'calibration.min_samples': 3,
+                  'calibration_file': str(tmp_path / 'rig.yaml')}
+    parameters.update(extra)
+    return parameters
+
+
+def feed(peer, under_test, source_pub, target_pub, transforms, rng, count):
+    source, target = small_clouds(rng)
+    for index in range(count):
+        publish_pair(peer, source_pub, target_pub, source, target)
+        assert peer.wait_for(lambda n=index + 1: len(transforms) >= n, 15.0)
+
+
+def test_calibration_on_tf_static_after_convergence_in_the_robot_frames(rng, tmp_path):
+    tree = robot_tree()
+    sink = RecordingTfSink(tree)
+    registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
+    parameters = calibrate_parameters(tmp_path, **{'calibration.parent_frame': TARGET_FRAME,
+                                                   'calibration.child_frame': 'camera_link'})
+    with running(registrar_factory=factory_for(registrar), parameters=parameters,
+                 tf_tree=tree, tf_sink=sink) as (under_test, peer):
+        io = setup_io(peer, under_test)
+        feed(peer, under_test, *io, rng, 2)
+        assert not sink.sent  # two samples: not converged yet
+        feed(peer, under_test, *io, rng, 1)
+        assert peer.wait_for(lambda: sink.sent, 10.0)
+        parent, child, T, stamp_ns, static = sink.sent[-1]
+        assert (parent, child, static) == (TARGET_FRAME, 'camera_link', True)
+        assert np.allclose(T, T_LIDAR_CAMLINK, atol=1e-9)
+        # ~/transform keeps its contract: the clouds' frames.
+        assert io[2][-1].child_frame_id == SOURCE_FRAME
+        assert np.allclose(transform_to_matrix(io[2][-1]), T_TARGET_SOURCE, atol=1e-6)
+
+        sent = len(sink.sent)
+        response = peer.call(Trigger, f'{NODE}/save_calibration')
+        assert response.success and 'on /tf_static' in response.message, response.message
+        assert len(sink.sent) == sent + 1 and sink.sent[-1][4]
+        T_saved, fields = load_calibration(tmp_path / 'rig.yaml')
+        assert (fields['parent_frame'], fields['child_frame']) == (TARGET_FRAME, 'camera_link')
+        assert np.allclose(T_saved, T_LIDAR_CAMLINK, atol=1e-6)
+        assert np.allclose(fields['measured']['matrix'], T_TARGET_SOURCE, atol=1e-6)
+        urdf = (tmp_path / 'rig.urdf').read_text()
+        assert f'<parent link="{TARGET_FRAME}"/>' in urdf
+        assert '<child link="camera_link"/>' in urdf and SOURCE_FRAME not in urdf.split('-->')[1]
+        status = diagnostics_status(_latest_diagnostics(peer), 'tf')
+        assert status.level == DiagnosticStatus.OK, status.message
+        assert f'{TARGET_FRAME} -> camera_link' in status.message
+    assert not sink.violations
+
+
+def _latest_diagnostics(peer):
+    arrays = peer.collect(DiagnosticArray, '/diagnostics')
+    assert peer.wait_for(lambda: arrays, 10.0)
+    return arrays[-1]
+
+
+def test_an_edge_that_would_give_a_second_parent_is_refused(rng, tmp_path):
+    tree = robot_tree()
+    sink = RecordingTfSink(tree)
+    registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
+    # Defaults: the clouds' frames, i.e. lidar_link -> camera_depth_optical_frame, whose
+    # optical frame already hangs below camera_link.
+    with running(registrar_factory=factory_for(registrar),
+                 parameters=calibrate_parameters(tmp_path), tf_tree=tree,
+                 tf_sink=sink) as (under_test, peer):
+        io = setup_io(peer, under_test)
+        feed(peer, under_test, *io, rng, 4)
+        status = diagnostics_status(_latest_diagnostics(peer), 'tf')
+        assert status.level == DiagnosticStatus.ERROR
+        assert 'second parent' in status.message and 'camera_link' in status.message
+        response = peer.call(Trigger, f'{NODE}/save_calibration')
+        assert response.success and 'not on /tf_static' in response.message
+        assert len(io[2]) == 4  # ~/transform is still published
+    assert not sink.sent and not sink.violations
+
+
+def test_continuous_mode_broadcasts_only_to_a_distinct_frame_when_asked(rng):
+    tree = robot_tree()
+    sink = RecordingTfSink(tree)
+    registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
+    parameters = {'warmup': False, 'calibration.child_frame': 'camera_link'}
+    with running(registrar_factory=factory_for(registrar), parameters=parameters,
+                 tf_tree=tree, tf_sink=sink) as (under_test, peer):
+        io = setup_io(peer, under_test)
+        feed(peer, under_test, *io, rng, 2)
+        assert not sink.sent  # not asked
+        under_test.node.set_parameters([_parameter('tf_child_frame', 'camera_link_vrhcf')])
+        feed(peer, under_test, *io, rng, 1)
+        assert peer.wait_for(lambda: sink.sent, 10.0)
+        parent, child, T, stamp_ns, static = sink.sent[-1]
+        assert (parent, child, static) == (TARGET_FRAME, 'camera_link_vrhcf', False)
+        assert np.allclose(T, T_LIDAR_CAMLINK, atol=1e-9)
+        assert stamp_ns == io[2][-1].header.stamp.sec * 10**9 + io[2][-1].header.stamp.nanosec
+        result = under_test.node.set_parameters([_parameter('tf_child_frame', 'camera_link')])
+        assert not result[0].successful and 'tf_child_frame' in result[0].reason
+    assert not sink.violations
+
+
+def _parameter(name, value):
+    from rclpy.parameter import Parameter
+
+    return Parameter(name, value=value)
+
+
+def test_tf_static_on_the_wire(rng, tmp_path):
+    tf2_msgs = pytest.importorskip('tf2_msgs.msg', reason='tf2_msgs is not installed (PyPI ROS '
+                                   'wheels); /tf_static is checked through the sink double')
+    from ros_support import LATCHED
+
+    tree = robot_tree()
+    registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
+    parameters = calibrate_parameters(tmp_path, **{'calibration.child_frame': 'camera_link'})
+    with running(registrar_factory=factory_for(registrar), parameters=parameters,
+                 tf_tree=tree) as (under_test, peer):
+        io = setup_io(peer, under_test)
+        feed(peer, under_test, *io, rng, 3)
+        static = peer.collect(tf2_msgs.TFMessage, '/tf_static', LATCHED)  # a late joiner
+        assert peer.wait_for(lambda: static, 10.0)
+        (transform,) = static[-1].transforms
+        assert (transform.header.frame_id, transform.child_frame_id) == (TARGET_FRAME,
+                                                                          'camera_link')
+        assert np.allclose(transform_to_matrix(transform), T_LIDAR_CAMLINK, atol=1e-6)

@@ -1,0 +1,191 @@
+"""The prior: what the extrinsic should be before this pair is registered, and what it does.
+
+Where it comes from, in order of precedence: the running calibration once it has converged
+(calibrate mode), the calibration restored from ``calibration_file`` at start, then
+``initial_guess`` (xyz + rpy parameters, stated between calibration.parent_frame and child_frame
+like a URDF joint) or, with ``initial_guess.from_tf``, what tf already says (a nominal URDF pose).
+
+What it does (vrhcf_ros.estimator):
+- a result further than ``prior.max_deviation_deg`` / ``prior.max_deviation_m`` from it is
+  rejected with the reason 'prior_deviation' (a gate on plausibility, not on quality);
+- when the global registration fails, ICP from the prior is tried (`refine_from_prior`) and
+  judged by the same gate as every result (vrhcf_core.scoring.judge with the registrar's
+  acceptance and confidence model).
+
+``calibration_file`` paths that are relative resolve against ``$ROS_HOME`` (default ``~/.ros``),
+the directory ROS 2 itself uses for per-user state, never against the shell's working directory.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+import math
+import os
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from vrhcf_core.calibration import load_calibration
+from vrhcf_core.pose import refine_icp
+from vrhcf_core.preprocess import preprocess_cloud
+from vrhcf_core.scoring import compute_evidence, inlier_mask, judge
+
+SAMPLE_POINTS = 5000  # points of each cloud that score a pose (the registrar's fitness sample)
+ICP_MAX_POINTS = 10000
+
+
+@dataclass(frozen=True)
+class Prior:
+    """T_target_source expected for one pair of cloud frames, and where it came from."""
+
+    T_target_source: np.ndarray  # (4, 4)
+    target_frame: str
+    source_frame: str
+    origin: str  # 'calibration', 'calibration_file', 'initial_guess', 'tf'
+
+    def matches(self, target_frame: str, source_frame: str) -> bool:
+        return (self.target_frame, self.source_frame) == (target_frame, source_frame)
+
+
+def matrix_from_xyz_rpy(xyz: Sequence[float], rpy: Sequence[float]) -> np.ndarray:
+    """T (4, 4) of a URDF origin: translation xyz (m), fixed-axis roll, pitch, yaw (rad)."""
+    if len(xyz) != 3 or len(rpy) != 3:
+        raise ValueError(f'initial_guess.xyz and .rpy need three numbers each, got {list(xyz)} '
+                         f'and {list(rpy)}')
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler('xyz', rpy).as_matrix()  # R = Rz(yaw) Ry(pitch) Rx(roll)
+    T[:3, 3] = xyz
+    return T
+
+
+def deviation(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(geodesic rotation angle in degrees, translation distance in m) between two poses."""
+    R = np.asarray(T_a)[:3, :3].T @ np.asarray(T_b)[:3, :3]
+    angle = math.degrees(float(np.linalg.norm(Rotation.from_matrix(R).as_rotvec())))
+    return angle, float(np.linalg.norm(np.asarray(T_a)[:3, 3] - np.asarray(T_b)[:3, 3]))
+
+
+def check_deviation(T_target_source: np.ndarray, prior: Prior, *, max_deviation_deg: float,
+                    max_deviation_m: float) -> str:
+    """'' when T lies within the gate around the prior (a limit of 0 is off), else why not."""
+    angle, distance = deviation(prior.T_target_source, T_target_source)
+    if (max_deviation_deg > 0.0 and angle > max_deviation_deg) or (
+            max_deviation_m > 0.0 and distance > max_deviation_m):
+        return (f'{angle:.1f} deg / {distance:.3f} m from the prior ({prior.origin}); gate '
+                f'prior.max_deviation_deg {max_deviation_deg:g} / prior.max_deviation_m '
+                f'{max_deviation_m:g}')
+    return ''
+
+
+def ros_home() -> Path:
+    """$ROS_HOME, else ~/.ros (where ROS 2 keeps per-user state such as logs)."""
+    return Path(os.environ.get('ROS_HOME') or Path.home() / '.ros').expanduser()
+
+
+def resolve_calibration_path(path: str) -> Path:
+    """An absolute (or ~) path as it is; a relative one below $ROS_HOME."""
+    candidate = Path(path).expanduser()
+    return candidate if candidate.is_absolute() else ros_home() / candidate
+
+
+@dataclass(frozen=True)
+class SavedCalibration:
+    """A calibration file read back: the measurement and how it was stated."""
+
+    path: Path
+    T_target_source: np.ndarray  # (4, 4) between the clouds' frames
+    target_frame: str
+    source_frame: str
+    T_parent_child: np.ndarray  # (4, 4) as saved for the robot description
+    parent_frame: str
+    child_frame: str
+    converged: bool
+    stamp_s: Optional[float]
+
+    def prior(self) -> Prior:
+        return Prior(self.T_target_source, self.target_frame, self.source_frame,
+                     'calibration_file')
+
+
+def read_saved_calibration(path: Path) -> SavedCalibration:
+    """Read a file written by ~/save_calibration; raises ValueError naming what is wrong."""
+    T_parent_child, fields = load_calibration(path)
+    measured = fields.get('measured') or {
+        # Files from before the frames were separated: the matrix is the measurement.
+        'target_frame': fields.get('parent_frame'), 'source_frame': fields.get('child_frame'),
+        'matrix': T_parent_child.tolist()}
+    T = np.asarray(measured.get('matrix'), dtype=np.float64)
+    if T.shape != (4, 4) or not measured.get('target_frame') or not measured.get('source_frame'):
+        raise ValueError(f'{path}: measured.target_frame, measured.source_frame and a 4x4 '
+                         'measured.matrix are required')
+    return SavedCalibration(
+        path=path, T_target_source=T, target_frame=str(measured['target_frame']),
+        source_frame=str(measured['source_frame']), T_parent_child=T_parent_child,
+        parent_frame=str(fields.get('parent_frame')), child_frame=str(fields.get('child_frame')),
+        converged=bool(fields.get('converged')), stamp_s=fields.get('stamp'))
+
+
+def _cap(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:
+    if len(points) <= limit:
+        return points
+    return points[rng.choice(len(points), limit, replace=False)]
+
+
+def refine_from_prior(registrar: Any, source: np.ndarray, target: np.ndarray, failed: Any,
+                      T_prior: np.ndarray, *, seed: int = 0) -> Optional[Any]:
+    """ICP from the prior after a failed global registration, judged by the one gate.
+
+    Needs the registrar's ``config`` and ``confidence_model`` (vrhcf_core.Registrar has both);
+    returns None without them. The evidence is the library's (`compute_evidence` over the failed
+    result's correspondences, scored under the ICP pose) and the rival hypothesis is the failed
+    global pose, so a prior that explains the correspondences no better than chance is rejected
+    like any other result. Returns a copy of ``failed`` with the new pose and verdict.
+    """
+    config = getattr(registrar, 'config', None)
+    model = getattr(registrar, 'confidence_model', None)
+    if config is None or model is None:
+        return None
+    acceptance = getattr(registrar, 'acceptance', config.acceptance)
+    rng = np.random.default_rng(seed)
+    clouds = []
+    for points, pre in ((source, config.source_preprocess), (target, config.target_preprocess)):
+        clouds.append(preprocess_cloud(
+            points, voxel_size_m=pre.voxel_size_m, min_range_m=pre.min_range_m,
+            max_range_m=pre.max_range_m, crop_min=pre.crop_min, crop_max=pre.crop_max,
+            max_points=pre.max_points, rng=rng))
+    source_pts, target_pts = clouds  # (N', 3), (M', 3)
+    if min(len(source_pts), len(target_pts)) < 16:
+        return None
+    pose = config.pose
+    T, _, _ = refine_icp(_cap(source_pts, ICP_MAX_POINTS, rng), _cap(target_pts, ICP_MAX_POINTS,
+                                                                    rng),
+                         np.asarray(T_prior, dtype=np.float64),
+                         max_correspondence_distance=pose.icp_max_correspondence_distance_m,
+                         max_iterations=pose.icp_max_iterations)
+    pairs = np.asarray(failed.correspondences, dtype=np.int64).reshape(-1, 2)  # (C, 2)
+    source_kp = np.asarray(failed.source_keypoints, dtype=np.float64)
+    target_kp = np.asarray(failed.target_keypoints, dtype=np.float64)
+    corr_source, corr_target = source_kp[pairs[:, 0]], target_kp[pairs[:, 1]]  # (C, 3)
+    threshold = pose.inlier_threshold_m
+    # The rival: the global pose, over the correspondences the ICP pose does not explain.
+    rest = ~inlier_mask(corr_source, corr_target, T, threshold_m=2.0 * threshold)
+    rival = int(inlier_mask(corr_source[rest], corr_target[rest],
+                            np.asarray(failed.transformation), threshold_m=threshold).sum())
+    evidence = compute_evidence(
+        T, corr_source, corr_target, source_keypoints=source_kp, target_keypoints=target_kp,
+        source_sample=_cap(source_pts, SAMPLE_POINTS, rng),
+        target_sample=_cap(target_pts, SAMPLE_POINTS, rng), target_tree=cKDTree(target_pts),
+        inlier_threshold_m=threshold, overlap_threshold_m=acceptance.overlap_threshold_m,
+        second_inliers=rival, rng=rng)
+    confidence = model.predict(evidence.features())
+    verdict = judge(num_inliers=evidence.num_inliers, num_correspondences=len(pairs),
+                    confidence=confidence, acceptance=acceptance)
+    return replace(failed, transformation=T, converged=verdict.accepted, reason=verdict.reason,
+                   message=verdict.message or 'ICP from the prior', confidence=confidence,
+                   fitness=evidence.fitness, inlier_rmse=evidence.inlier_rmse_m,
+                   num_inliers=evidence.num_inliers,
+                   inlier_mask=inlier_mask(corr_source, corr_target, T, threshold_m=threshold),
+                   transformation_before_refine=np.asarray(T_prior, dtype=np.float64),
+                   evidence=evidence)
