@@ -121,7 +121,7 @@ def _training_data(opts: TrainOptions, config: RegistrationConfig):
     val_seeds = range(900_000 + opts.seed * 1000, 900_000 + opts.seed * 1000 + opts.val_pairs)
     cache = Path(opts.data_dir) if opts.data_dir else None
     vg = config.voxel_grid
-    norm = '' if vg.normalization == 'msn' else f'_{vg.normalization}'
+    norm = '_msnc' if vg.normalization == 'msn' else f'_{vg.normalization}'  # msnc: from centre
     grid = {'preset': config.name, 'grid': [vg.num_radial, vg.num_latitude, vg.num_longitude],
             'normalization': vg.normalization, 'soft': vg.soft,
             'radius_m': config.patches.radius_m, 'num_points': config.patches.num_points,
