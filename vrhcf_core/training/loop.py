@@ -150,7 +150,7 @@ def _training_data(opts: TrainOptions, config: RegistrationConfig):
                           'variants': list(opts.real_variants),
                           'pairs': opts.real_pairs_per_scan,
                           'val_pairs': opts.real_val_pairs_per_scan,
-                          'overlap': list(opts.real_overlap), 'version': 1})
+                          'overlap': list(opts.real_overlap), 'version': 2})
     real = dict(variants=opts.real_variants, overlap=opts.real_overlap,
                 num_keypoints=opts.keypoints_per_pair, workers=opts.workers,
                 progress=opts.progress)
