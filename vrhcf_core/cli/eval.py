@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import sys
 
-from vrhcf_core.eval.evaluation import evaluate_method, write_report
+from vrhcf_core.eval.engine import ENGINES, evaluate
+from vrhcf_core.eval.evaluation import write_report
 from vrhcf_core.eval.scans import DEFAULT_OVERLAP, SPLITS, VARIANTS, ScanDataset
 from vrhcf_core.sim.overlap import check_overlap_range
 
@@ -41,6 +42,12 @@ def add_arguments(parser) -> None:
     parser.add_argument('--source-topic', default=None, help='bag: source PointCloud2 topic')
     parser.add_argument('--target-topic', default=None, help='bag: target PointCloud2 topic')
     parser.add_argument('--gt-topic', default=None, help='bag: ground-truth TransformStamped')
+    parser.add_argument('--engine', default='local', choices=ENGINES,
+                        help='local (this process) or ray (same records, pairs in parallel)')
+    parser.add_argument('--address', default=None,
+                        help="ray: cluster to join ('auto', 'ray://host:10001'); default starts "
+                             'a local one')
+    parser.add_argument('--workers', type=int, default=2, help='ray: CPUs of a local cluster')
 
 
 def load_dataset(args) -> list:
@@ -74,16 +81,20 @@ def load_dataset(args) -> list:
 
 def run(args) -> int:
     from vrhcf_core.eval.baselines import make_method
+    from vrhcf_core.registrar import default_preset
 
     pairs = load_dataset(args)
     records = []
     for spec in args.method or ['vrhcf']:
-        method = make_method(spec, device=args.device, weights=args.weights,
-                             voxel_size_m=args.voxel_size, seed=args.seed)
-        name = spec if ':' in spec or not spec.startswith('vrhcf') else \
-            f'vrhcf:{method.config.name}'
-        print(f'evaluating {name} on {len(pairs)} pairs', file=sys.stderr)
-        records += evaluate_method(method, pairs, method_name=name)
+        if spec == 'vrhcf':
+            spec = f'vrhcf:{default_preset()}'
+        kwargs = {'device': args.device, 'weights': args.weights,
+                  'voxel_size_m': args.voxel_size, 'seed': args.seed}
+        method = make_method(spec, **kwargs)  # a bad spec or missing weights fails here
+        print(f'evaluating {spec} on {len(pairs)} pairs ({args.engine})', file=sys.stderr)
+        records += evaluate(spec, pairs, method_name=spec, method_kwargs=kwargs,
+                            engine=args.engine, address=args.address, workers=args.workers,
+                            method=method if args.engine == 'local' else None)
     write_report(records, output=args.output, markdown=args.markdown, plots=args.plots,
                  title=f'{args.dataset}: {args.root}')
     return 0

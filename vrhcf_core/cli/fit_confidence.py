@@ -47,7 +47,7 @@ def add_arguments(parser) -> None:
     parser.add_argument('--real', default=None,
                         help='folder of real scans: adds their training-split derived pairs')
     parser.add_argument('--real-seeds', type=int, default=3,
-                        help='derived pairs per scan and variant')
+                        help='derived pairs per training scan and variant')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--l2', type=float, default=1.0, help='L2 penalty of the logistic fit')
     parser.add_argument('--output', default=None,
@@ -83,10 +83,13 @@ def _sim_pairs(count: int, *, seed: int, overlap: tuple[float, float]) -> list:
     return pairs
 
 
-def _real_pairs(root: str, *, seeds: int) -> list:
-    from vrhcf_core.eval.scans import ScanPairDataset
+def _real_pairs(root: str, *, pairs_per_scan: int, seed: int,
+                overlap: tuple[float, float]) -> list:
+    """Pairs derived from the training split of the scans (never the held-out scans)."""
+    from vrhcf_core.eval.scans import ScanDataset
 
-    return list(ScanPairDataset(root, split='train', seeds=range(seeds)))
+    return list(ScanDataset(root, split='train', pairs_per_scan=pairs_per_scan,
+                            seed=CALIBRATION_SEED + seed, overlap=overlap))
 
 
 def run(args) -> int:
@@ -97,7 +100,8 @@ def run(args) -> int:
     registrar = Registrar(config, device=args.device, weights=args.weights)
     pairs = _sim_pairs(args.sim_pairs, seed=args.seed, overlap=tuple(args.overlap))
     if args.real:
-        pairs += _real_pairs(args.real, seeds=args.real_seeds)
+        pairs += _real_pairs(args.real, pairs_per_scan=args.real_seeds, seed=args.seed,
+                             overlap=tuple(args.overlap))
     print(f'fit-confidence: registering {len(pairs)} pairs with {args.preset!r}',
           file=sys.stderr)
     samples = collect_samples(registrar, pairs)
