@@ -30,6 +30,7 @@ from vrhcf_core.training.loss import (
     hardest_contrastive_loss,
 )
 from vrhcf_core.training.mining import MinedPatches, mine_scans, mine_simulated
+from vrhcf_core.voxelization import normalize_grid
 
 __all__ = ['TrainOptions', 'data_description', 'train']
 
@@ -116,12 +117,17 @@ def _training_data(opts: TrainOptions, config: RegistrationConfig):
     Training and validation rooms come from disjoint seed ranges; real validation pairs are
     other pair indices of the training-split scans (held-out scans are never read). Each mined
     set is cached under a name holding a digest of everything that changes it.
+
+    Grids are mined and cached unnormalized and normalized here with the preset's method, so
+    the MSN network and its sphere-normalization ablation train on one mined set.
     """
+    method = config.voxel_grid.normalization
+    config = config.with_stage(voxel_grid={'normalization': 'none'})
     train_seeds = range(1000 + opts.seed * 100_000, 1000 + opts.seed * 100_000 + opts.train_pairs)
     val_seeds = range(900_000 + opts.seed * 1000, 900_000 + opts.seed * 1000 + opts.val_pairs)
     cache = Path(opts.data_dir) if opts.data_dir else None
     vg = config.voxel_grid
-    norm = '_msnc' if vg.normalization == 'msn' else f'_{vg.normalization}'  # msnc: from centre
+    norm = '_raw'  # unnormalized grids (any normalization is applied after loading)
     grid = {'preset': config.name, 'grid': [vg.num_radial, vg.num_latitude, vg.num_longitude],
             'normalization': vg.normalization, 'soft': vg.soft,
             'radius_m': config.patches.radius_m, 'num_points': config.patches.num_points,
@@ -145,7 +151,7 @@ def _training_data(opts: TrainOptions, config: RegistrationConfig):
                          cache=name('val', opts.val_pairs), **common)
     scans = _real_scans(opts)
     if not scans:
-        return train, val
+        return _normalized(train, method), _normalized(val, method)
     real_key = _data_key({**grid, 'scans': {p.stem: _file_digest(p) for p in scans},
                           'variants': list(opts.real_variants),
                           'pairs': opts.real_pairs_per_scan,
@@ -166,8 +172,14 @@ def _training_data(opts: TrainOptions, config: RegistrationConfig):
                           cache=cache / f'real_val_{real_key}.npz' if cache else None, **real)
     LOGGER.info('patches: simulated %d + real %d (training), %d + %d (validation)',
                 len(train), len(real_train), len(val), len(real_val))
-    return (MinedPatches.concatenate([train, real_train]),
-            MinedPatches.concatenate([val, real_val]))
+    return (_normalized(MinedPatches.concatenate([train, real_train]), method),
+            _normalized(MinedPatches.concatenate([val, real_val]), method))
+
+
+def _normalized(patches: MinedPatches, method: str) -> MinedPatches:
+    return MinedPatches(normalize_grid(patches.source, method),
+                        normalize_grid(patches.target, method), patches.positions,
+                        patches.group)
 
 
 def train(opts: TrainOptions, *, data: Optional[tuple[MinedPatches, MinedPatches]] = None) -> dict:
