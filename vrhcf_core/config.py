@@ -327,8 +327,13 @@ PRESETS: dict[str, RegistrationConfig] = {
         pose=PoseConfig(method='svd'),
     ),
     'fast': _FAST,
+    # The grid itself as descriptor needs no weights. Whole-sphere normalization: MSN counted
+    # from the centre divides the sparse inner shells by their own small mass, and their
+    # sampling noise then weighs as much as the whole sphere in a flat descriptor (held-out
+    # patch IR 0.136 vs 0.216 sphere); a trained network learns to weigh the shells instead.
     'handcrafted': replace(
         _FAST, name='handcrafted',
+        voxel_grid=replace(_FAST.voxel_grid, normalization='sphere'),
         descriptor=DescriptorConfig(kind='handcrafted'),
     ),
 }

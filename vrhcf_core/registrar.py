@@ -23,7 +23,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vrhcf_core.config import AcceptanceConfig, RegistrationConfig
-from vrhcf_core.descriptors import DescriptorExtractor, describe_keypoints, resolve_device
+from vrhcf_core.descriptors import (
+    DescriptorExtractor,
+    describe_fpfh,
+    describe_keypoints,
+    resolve_device,
+)
 from vrhcf_core.filtering import filter_correspondences
 from vrhcf_core.keypoints import sample_keypoints
 from vrhcf_core.matching import match_descriptors
@@ -380,6 +385,11 @@ class Registrar:
 
     def _describe(self, points, centers, rng, timings) -> np.ndarray:
         vg, pc = self.config.voxel_grid, self.config.patches
+        if self.config.descriptor.kind == 'fpfh':  # the 'w/o SV' ablation: a point descriptor
+            start = time.perf_counter()
+            descriptors = describe_fpfh(points, centers, radius_m=pc.radius_m)
+            timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
+            return descriptors
         spherical = describe_keypoints(points, centers, radius_m=pc.radius_m,
                                        num_points=pc.num_points, num_radial=vg.num_radial,
                                        num_latitude=vg.num_latitude,

@@ -27,6 +27,7 @@ import numpy as np
 
 from vrhcf_core.config import RegistrationConfig
 from vrhcf_core.eval.evaluation import PairRecord, evaluate_method, summarize_records, write_report
+from vrhcf_core.registrar import Registrar
 
 __all__ = ['AblationRow', 'SimulatedPair', 'ablation_markdown', 'ablation_rows',
            'aggregate_ablations', 'bench_methods', 'make_suite', 'run_ablations', 'run_bench',
@@ -146,8 +147,6 @@ def run_bench(*, pairs_per_category: int, quick: bool, device: str = 'auto', see
               output: Optional[str] = None, markdown: Optional[str] = None,
               plots: Optional[str] = None, include_paper: bool = False) -> dict:
     from vrhcf_core.eval.baselines import make_method
-    from vrhcf_core.registrar import Registrar
-
     start = time.perf_counter()
     suite = make_suite(pairs_per_category)
     records, voxels = [], {}
@@ -236,34 +235,6 @@ def ablation_rows(base: Optional[RegistrationConfig] = None) -> list[AblationRow
     return rows
 
 
-def _make_registrar(config: RegistrationConfig, device: str):
-    from vrhcf_core.registrar import Registrar
-
-    if config.descriptor.kind != 'fpfh':
-        return Registrar(config, device=device)
-    return _fpfh_registrar_class()(config, device=device)
-
-
-def _fpfh_registrar_class():
-    from vrhcf_core.descriptors import describe_fpfh
-    from vrhcf_core.registrar import Registrar
-
-    class FpfhRegistrar(Registrar):
-        """The registrar with FPFH at the keypoints in place of the spherical voxel stages.
-
-        Until `Registrar` dispatches descriptor kind 'fpfh' itself, the ablation swaps only the
-        description step; every other stage is the registrar's own.
-        """
-
-        def _describe(self, points, centers, rng, timings):
-            start = time.perf_counter()
-            descriptors = describe_fpfh(points, centers, radius_m=self.config.patches.radius_m)
-            timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
-            return descriptors
-
-    return FpfhRegistrar
-
-
 def _spread(values: Sequence[float]) -> dict:
     finite = [float(v) for v in values if v is not None and math.isfinite(v)]
     if not finite:
@@ -339,7 +310,7 @@ def run_ablations(*, pairs_per_category: int, seeds: Sequence[int] = ABLATION_SE
         suite = make_suite(pairs_per_category, seed=suite_seed(seed), scenarios=scenarios,
                            difficulties=difficulties, progress=progress)
         for row in rows:
-            method = _make_registrar(replace(row.config, seed=seed), device)
+            method = Registrar(replace(row.config, seed=seed), device=device)
             name = f'{row.label} [seed {seed}]'
             print(f'ablations: {name}', file=sys.stderr)
             mine = evaluate_method(method, suite, method_name=name, progress=progress)
