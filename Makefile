@@ -25,8 +25,10 @@ $(STAMP): setup.py setup.cfg package.xml scripts/install_ament_index.sh
 	@bash scripts/install_ament_index.sh $(abspath $(VENV))
 	@touch $(STAMP)
 
+# A DDS domain of its own unless ROS_DOMAIN_ID is set: two demos (or a test run) on one host
+# would otherwise receive each other's bag replay.
 demo: $(STAMP)
-	$(VPY) -m vrhcf_ros.tools.demo --output demo
+	ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-$$((RANDOM % 101 + 1))} $(VPY) -m vrhcf_ros.tools.demo --output demo
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check vrhcf_core msg_adapters vrhcf_ros test launch benchmarks setup.py

@@ -2,8 +2,9 @@
 
 The steps, each in its own piece: read the topics and the ground truth from the bag; start
 the node as a subprocess (`NodeProcess`: the same executable a robot runs, its inputs
-remapped to the bag's topics); subscribe to what it publishes (`Collector`); replay the bag
-with `BagPlayer`, logging when each cloud went out; wait until every pair the node formed is
+remapped to the bag's topics); subscribe to what it publishes (`Collector`); once it is
+subscribed and its warm-up is done, replay the bag with `BagPlayer`, logging when each cloud
+went out; wait until every pair the node formed is
 registered or counted as dropped; stop the node with SIGINT; score the received transforms
 against the ground truth recorded in the bag (`scorer`: the TransformStamped or /tf_static
 chain at the output's stamp).
@@ -146,16 +147,18 @@ class _Live:
 
 def _wait_until_ready(process: NodeProcess, player: BagPlayer, collector: Collector,
                       topics: BagTopics, timeout_s: float) -> None:
-    """Until the node subscribes to both inputs and reports diagnostics; RegressionError
-    when it does not within `timeout_s` or dies."""
+    """Until the node subscribes to both inputs and reports diagnostics saying it is idle (its
+    warm-up registration done, so the first pairs of the bag are not dropped while it runs);
+    RegressionError when it does not within `timeout_s` or dies."""
     started = time.monotonic()
     while time.monotonic() - started < timeout_s and process.alive():
-        if (player.wait_for_subscribers([topics.source, topics.target], timeout_s=0.2)
-                and collector.latest_diagnostics()):
-            return
+        if player.wait_for_subscribers([topics.source, topics.target], timeout_s=0.2):
+            reports = collector.latest_diagnostics()
+            if reports and not reports[-1].get('busy', False):
+                return
     raise RegressionError(
-        f'the node did not come up within {timeout_s:.0f} s (alive: {process.alive()}); its '
-        f'log ends with:\n{process.log_text(2000)}')
+        f'the node did not come up (subscribed, warmed up) within {timeout_s:.0f} s (alive: '
+        f'{process.alive()}); its log ends with:\n{process.log_text(2000)}')
 
 
 def _wait_until_drained(process: NodeProcess, collector: Collector, ended_wall_s: float,
