@@ -16,6 +16,23 @@ def record(method, category, re, te, ir=0.5, mir=0.1, total=1.0):
                       time_feature_s=0.4 * total, time_pose_s=0.6 * total, time_total_s=total)
 
 
+def test_verdict_figures_count_accepted_right_and_wrong_results():
+    rows = [(1.0, True, 0.9), (2.0, True, 0.8), (3.0, False, 0.3), (40.0, True, 0.7),
+            (50.0, False, 0.1)]  # (RE, accepted, confidence): 3 right, 1 wrong accepted
+    records = []
+    for re, accepted, confidence in rows:
+        r = record('a', 'x/easy', re, 0.1)
+        r.converged, r.confidence = accepted, confidence
+        records.append(r)
+    o = summarize_records(records)['a']['overall']
+    assert o['RR'] == pytest.approx(3 / 5)
+    assert o['accepted'] == pytest.approx(3 / 5)
+    assert o['accepted_correct_share'] == pytest.approx(2 / 3)  # of the 3 right ones
+    assert o['wrong_accepted'] == pytest.approx(1 / 5)  # of all pairs
+    brier = np.mean([(0.9 - 1) ** 2, (0.8 - 1) ** 2, (0.3 - 1) ** 2, 0.7 ** 2, 0.1 ** 2])
+    assert o['brier'] == pytest.approx(brier)
+
+
 def test_summary_follows_the_paper_definitions():
     records = [record('a', 'x/easy', 1.0, 0.1), record('a', 'x/easy', 20.0, 0.1, mir=0.01),
                record('a', 'x/hard', 3.0, 0.5, ir=0.0), record('a', 'x/hard', 5.0, 0.2, ir=1.0)]
@@ -115,6 +132,8 @@ def test_vrhcf_eval_writes_report_table_and_plots(tiny_3dcsr, tmp_path):
     assert 'overall RR %' in md.read_text()
     assert (plots / 'error_cdf.png').stat().st_size > 10_000
     assert (plots / 'runtime.png').stat().st_size > 10_000
+    assert (plots / 'reliability.png').stat().st_size > 10_000
+    assert 'wrong accepted' in md.read_text()
 
 
 def test_vrhcf_eval_rejects_an_empty_dataset(tmp_path, capsys):

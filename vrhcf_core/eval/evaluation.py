@@ -20,6 +20,7 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
+from vrhcf_core.eval.confidence_fit import plot_reliability
 from vrhcf_core.eval.metrics import (
     inlier_ratio,
     registration_success,
@@ -54,6 +55,7 @@ class PairRecord:
     re_before_deg: float = math.inf  # the pose before ICP refinement (or the final pose)
     te_before_m: float = math.inf
     success_before: bool = False
+    confidence: float = 0.0  # the method's calibrated probability that the pose is right
 
 
 def _record(method_name: str, pair, result, T_gt: np.ndarray, elapsed: float) -> PairRecord:
@@ -77,7 +79,8 @@ def _record(method_name: str, pair, result, T_gt: np.ndarray, elapsed: float) ->
         time_total_s=float(result.timings.get('total', elapsed)),
         re_before_deg=float(rotation_error_deg(T_before[:3, :3], T_gt[:3, :3])),
         te_before_m=float(translation_error_m(T_before[:3, 3], T_gt[:3, 3])),
-        success_before=bool(registration_success(T_before, T_gt)))
+        success_before=bool(registration_success(T_before, T_gt)),
+        confidence=float(getattr(result, 'confidence', 0.0)))
 
 
 def evaluate_method(method, pairs: Sequence, *, method_name: str,
@@ -127,6 +130,14 @@ def _stats(records: Sequence[PairRecord]) -> dict:
         'time_total_median_s': float(np.median([r.time_total_s for r in records])) if n
         else float('nan'),
         'errors': sum(1 for r in records if r.error),
+        # the verdict: accepted results that are right, as a share of the right ones (the
+        # issue's '>= 0.9 x RR'), and wrong results accepted, as a share of all pairs
+        'accepted': mean([float(r.converged) for r in records]),
+        'accepted_correct_share': (sum(r.converged and r.success for r in records) / len(ok)
+                                   if ok else float('nan')),
+        'wrong_accepted': (sum(r.converged and not r.success for r in records) / n if n
+                           else float('nan')),
+        'brier': mean([(r.confidence - float(r.success)) ** 2 for r in records]),
     }
 
 
@@ -163,6 +174,13 @@ def markdown_table(summary: dict, *, title: str = '') -> str:
                      f' | {_fmt(o["RR"], True)} | {_fmt(o["IR"], True)} | '
                      f'{_fmt(o["FMR"], True)} | {_fmt(o["RE_deg"])} | '
                      f'{_fmt(o["TE_m"], digits=3)} |')
+    lines += ['', '| method | RR % | accepted % | accepted & right / right % | wrong accepted % '
+              '(of all) | Brier |', '|---|---|---|---|---|---|']
+    for method, per in summary.items():
+        o = per['overall']
+        lines.append(f'| {method} | {_fmt(o["RR"], True)} | {_fmt(o["accepted"], True)} | '
+                     f'{_fmt(o["accepted_correct_share"], True)} | '
+                     f'{_fmt(o["wrong_accepted"], True)} | {_fmt(o["brier"], digits=3)} |')
     lines += ['', '| method | feature s | pose s | total s (mean) | total s (median) |',
               '|---|---|---|---|---|']
     for method, per in summary.items():
@@ -174,7 +192,8 @@ def markdown_table(summary: dict, *, title: str = '') -> str:
 
 
 def plot_records(records: Sequence[PairRecord], directory) -> list[Path]:
-    """RE and TE CDFs per method, and runtime bars (feature / pose), as PNG files."""
+    """RE and TE CDFs per method, runtime bars (feature / pose) and the confidence reliability
+    diagram (predicted vs observed success), as PNG files."""
     import matplotlib
 
     matplotlib.use('Agg')
@@ -222,7 +241,10 @@ def plot_records(records: Sequence[PairRecord], directory) -> list[Path]:
     bars = directory / 'runtime.png'
     fig.savefig(bars, dpi=110)
     plt.close(fig)
-    return [cdf, bars]
+    groups = {m: (np.array([r.confidence for r in records if r.method == m]),
+                  np.array([r.success for r in records if r.method == m])) for m in methods}
+    reliability = plot_reliability(groups, directory / 'reliability.png')
+    return [cdf, bars, reliability]
 
 
 def write_report(records: Sequence[PairRecord], *, output: Optional[str] = None,
