@@ -11,10 +11,7 @@
 """
 from __future__ import annotations
 
-import math
 from typing import Any, Mapping, Optional
-
-import numpy as np
 
 from vrhcf_ros import params as node_params
 from vrhcf_ros.estimator import CalibrationSession, Estimator, save_stated
@@ -64,7 +61,7 @@ class CalibrationLifecycle:
         outputs = self._publication.outputs
         outputs.transform(saved.T_target_source, saved.target_frame, saved.source_frame, stamp)
         outputs.publish(outputs.pose_pub, pose_with_covariance(
-            saved.T_parent_child, np.diag(np.full(6, math.inf)), saved.parent_frame, stamp))
+            saved.T_parent_child, saved.covariance(), saved.parent_frame, stamp))
         if values['mode'] == 'calibrate' and values['publish_tf']:
             self._pending_static = saved
         self._logger.info(f'restored {path}: {saved.parent_frame} <- {saved.child_frame} '

@@ -103,6 +103,13 @@ class SavedCalibration:
     child_frame: str
     converged: bool
     stamp_s: Optional[float]
+    translation_spread_m: float = math.inf
+    rotation_spread_deg: float = math.inf
+
+    def covariance(self) -> np.ndarray:
+        """(6, 6) isotropic fixed-axis covariance from the saved spreads (inf when absent)."""
+        return np.diag([self.translation_spread_m ** 2] * 3
+                       + [math.radians(self.rotation_spread_deg) ** 2] * 3)
 
     def prior(self) -> Prior:
         return Prior(self.T_target_source, self.target_frame, self.source_frame,
@@ -124,7 +131,9 @@ def read_saved_calibration(path: Path) -> SavedCalibration:
         path=path, T_target_source=T, target_frame=str(measured['target_frame']),
         source_frame=str(measured['source_frame']), T_parent_child=T_parent_child,
         parent_frame=str(fields.get('parent_frame')), child_frame=str(fields.get('child_frame')),
-        converged=bool(fields.get('converged')), stamp_s=fields.get('stamp'))
+        converged=bool(fields.get('converged')), stamp_s=fields.get('stamp'),
+        translation_spread_m=float(fields.get('translation_spread_m', math.inf)),
+        rotation_spread_deg=float(fields.get('rotation_spread_deg', math.inf)))
 
 
 def _cap(points: np.ndarray, limit: int, rng: np.random.Generator) -> np.ndarray:

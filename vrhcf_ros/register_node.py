@@ -331,17 +331,18 @@ class RegisterNode(Node):
             return False, f'input rejected by the registrar: {error}'
         if self.outputs.closed:
             return False, 'node is shutting down'
-        with self._stats_lock:
-            self._stats.record(outcome)
         if not outcome.accepted:
+            with self._stats_lock:
+                self._stats.record(outcome)
             self._throttle.warn(f'quality.{outcome.reason}', f'result rejected by the quality '
                                 f'gate ({outcome.text}); keeping the last good transform')
             return False, f'rejected by the quality gate: {outcome.text} ({outcome.summary})'
-
+        # Counted once sent, so a registered count never runs ahead of the outputs.
         if not self._publication.accepted(outcome, source, target, self._values):
             return False, 'node is shutting down'
         latency_s = (self.get_clock().now().nanoseconds - source.stamp_ns) / NS_PER_S
         with self._stats_lock:
+            self._stats.record(outcome)
             self._stats.record_published(latency_s, time.monotonic())
         estimate, text = outcome.estimate, ''
         if estimate is not None:

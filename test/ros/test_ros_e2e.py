@@ -138,6 +138,9 @@ def test_calibrate_converges_to_ground_truth(rig_pairs, tmp_path):
             publish_rig_pair(peer, source_pub, target_pub, camera, lidar)
             assert peer.wait_for(lambda i=index: registered(under_test) > i,
                                  REGISTRATION_TIMEOUT_S)
+        # Every accepted estimate has reached the peer before the last one is read.
+        assert peer.wait_for(lambda: len(transforms) == under_test.node.diagnostics_values()[2][
+            'pairs_accepted'], 10.0)
         assert transforms and poses
         T = transform_to_matrix(transforms[-1])
         rotation_deg, translation_m = errors(T, rig.T_lidar_camera)

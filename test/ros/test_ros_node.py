@@ -222,6 +222,12 @@ def test_input_qos(rng, reliable_input, publisher_qos):
             assert level == 2 and 'incompatible QoS' in message
             return
         assert peer.wait_for_subscribers(source_pub) and peer.wait_for_subscribers(target_pub)
+        # Matching is not atomic: both ends must see each other before best effort delivers.
+        subscriptions = under_test.node._subscriptions_by_side.values()
+        assert peer.wait_for(lambda: all(s.get_publisher_count() >= 1 for s in subscriptions),
+                             15.0)
+        assert peer.wait_for(
+            lambda: under_test.node.outputs.transform_pub.get_subscription_count() >= 1, 15.0)
         publish_pair(peer, source_pub, target_pub, source, target)
         assert peer.wait_for(lambda: len(transforms) == 1, 15.0)
 

@@ -103,6 +103,8 @@ def test_calibration_restored_on_start_from_ros_home(rng, tmp_path, monkeypatch)
         assert peer.wait_for(lambda: restored and poses, 15.0)
         assert np.allclose(transform_to_matrix(restored[0]), T_TARGET_SOURCE, atol=1e-6)
         assert poses[0].header.frame_id == TARGET_FRAME
+        covariance = np.array(poses[0].pose.covariance).reshape(6, 6)
+        assert np.all(np.isfinite(covariance)) and np.all(np.diag(covariance) >= 0.0)
         # Republished on /tf_static once tf has settled (the camera frame has no parent here).
         assert peer.wait_for(lambda: sink.sent, 15.0)
         assert sink.sent[0][:2] == (TARGET_FRAME, SOURCE_FRAME) and sink.sent[0][4]

@@ -10,12 +10,14 @@ import numpy as np
 import pytest
 from ros_support import (
     NODE,
+    RELIABLE,
     SOURCE_FRAME,
     T_TARGET_SOURCE,
     TARGET_FRAME,
     FakeTfTree,
     GroundTruthRegistrar,
     RecordingTfSink,
+    cloud_msg,
     diagnostics_status,
     factory_for,
     make_T,
@@ -165,3 +167,33 @@ def test_tf_static_on_the_wire(rng, tmp_path):
         assert (transform.header.frame_id, transform.child_frame_id) == (TARGET_FRAME,
                                                                           'camera_link')
         assert np.allclose(transform_to_matrix(transform), T_LIDAR_CAMLINK, atol=1e-6)
+
+
+def test_demo_parameters_keep_the_demo_bags_tf_tree(rng):
+    """`make demo` runs with tf on against the demo bag's /tf_static (base_link -> the camera's
+    optical frame and base_link -> velodyne): nothing may give either a second parent."""
+    from vrhcf_ros.tools.bag_writer import FRAMES
+    from vrhcf_ros.tools.demo import NODE_PARAMETERS
+
+    camera, lidar, base = FRAMES['camera'], FRAMES['lidar'], FRAMES['base']
+    T_base_lidar = make_T([0.0, 0.0, 0.1], [0.1, 0.0, 0.4])
+    tree = FakeTfTree({camera: (base, T_base_lidar @ T_TARGET_SOURCE),
+                       lidar: (base, T_base_lidar)})
+    sink = RecordingTfSink(tree)
+    registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
+    parameters = {k: v for k, v in NODE_PARAMETERS.items() if k != 'preset'}
+    assert parameters['publish_tf'] is True
+    parameters.update(warmup=False)
+    with running(registrar_factory=factory_for(registrar), parameters=parameters,
+                 tf_tree=tree, tf_sink=sink) as (under_test, peer):
+        source_pub, target_pub, transforms = setup_io(peer, under_test, RELIABLE)
+        source, target = small_clouds(rng)
+        for index in range(parameters['calibration.min_samples'] + 1):
+            stamp = peer.node.get_clock().now().to_msg()
+            source_pub.publish(cloud_msg(source, camera, stamp))
+            target_pub.publish(cloud_msg(target, lidar, stamp))
+            assert peer.wait_for(lambda n=index + 1: len(transforms) >= n, 15.0)
+        assert peer.wait_for(lambda: sink.sent, 10.0)
+    assert {(parent, child) for parent, child, *_ in sink.sent} == {
+        (lidar, f'{camera}_vrhcf')}
+    assert tree.parents()[camera] == base and not sink.violations

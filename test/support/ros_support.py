@@ -9,9 +9,10 @@ import contextlib
 import os
 import subprocess
 import sys
+import tempfile
 import threading
 import time
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Optional
 
 from geometry_msgs.msg import TransformStamped
 import numpy as np
@@ -26,6 +27,10 @@ from sensor_msgs.msg import PointCloud2
 
 from msg_adapters import xyz_to_pointcloud2
 from vrhcf_core.config import AcceptanceConfig
+
+# A relative calibration_file lies below $ROS_HOME and the node restores it at start: tests
+# must never read (or write) a user's ~/.ros, so every node here gets a fresh ROS_HOME.
+os.environ['ROS_HOME'] = tempfile.mkdtemp(prefix='vrhcf-test-ros-home-')
 
 BEST_EFFORT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
                          reliability=ReliabilityPolicy.BEST_EFFORT,
@@ -198,7 +203,7 @@ class GroundTruthRegistrar:
         self.num_correspondences = num_correspondences
         self.noise = noise
         self.acceptance = acceptance or AcceptanceConfig()
-        self.acceptance_history: List[AcceptanceConfig] = []
+        self.acceptance_history: list[AcceptanceConfig] = []
         self.config = None  # the RegistrationConfig the node built (set by factory_for)
         self.confidence_model = None  # set one to let the node try ICP from a prior
         self.device = 'cpu'
@@ -250,7 +255,7 @@ def counting_confidence_model():
                            intercept=-4.0 * float(np.log1p(20.0)), provenance={'test': True})
 
 
-def factory_for(registrar: Any, captured: Optional[Dict[str, Any]] = None):
+def factory_for(registrar: Any, captured: Optional[dict[str, Any]] = None):
     """A registrar_factory returning ``registrar`` (given the config's acceptance, as the real
     Registrar is) and recording the config it was given."""
     def factory(config, *, device, weights):
@@ -269,11 +274,11 @@ class FakeTfTree:
     """A tf buffer double: {child: (parent, T_parent_child)} edges, like a URDF-like tree that
     robot_state_publisher and a camera driver put on tf; `lookup` composes along the tree."""
 
-    def __init__(self, edges: Optional[Dict[str, tuple]] = None) -> None:
+    def __init__(self, edges: Optional[dict[str, tuple]] = None) -> None:
         self._lock = threading.Lock()
-        self.edges: Dict[str, tuple] = dict(edges or {})
+        self.edges: dict[str, tuple] = dict(edges or {})
 
-    def parents(self) -> Dict[str, str]:
+    def parents(self) -> dict[str, str]:
         with self._lock:
             return {child: parent for child, (parent, _) in self.edges.items()}
 
@@ -307,8 +312,8 @@ class RecordingTfSink:
 
     def __init__(self, tree: FakeTfTree) -> None:
         self.tree = tree
-        self.sent: List[tuple] = []  # (parent, child, T, stamp_ns, static)
-        self.violations: List[str] = []
+        self.sent: list[tuple] = []  # (parent, child, T, stamp_ns, static)
+        self.violations: list[str] = []
 
     def send(self, parent_frame, child_frame, T_parent_child, stamp_ns, *, static):
         current = self.tree.parents().get(child_frame)
@@ -336,8 +341,8 @@ class Peer:
         self.node = Node(name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self.messages: Dict[str, List[Any]] = {}
-        self.arrivals: Dict[str, List[float]] = {}
+        self.messages: dict[str, list[Any]] = {}
+        self.arrivals: dict[str, list[float]] = {}
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
@@ -352,9 +357,9 @@ class Peer:
     def publisher(self, msg_type, topic: str, qos: QoSProfile = BEST_EFFORT):
         return self.node.create_publisher(msg_type, topic, qos)
 
-    def collect(self, msg_type, topic: str, qos: QoSProfile = RELIABLE) -> List[Any]:
-        bucket: List[Any] = []
-        arrivals: List[float] = []
+    def collect(self, msg_type, topic: str, qos: QoSProfile = RELIABLE) -> list[Any]:
+        bucket: list[Any] = []
+        arrivals: list[float] = []
         with self._lock:
             self.messages[topic] = bucket
             self.arrivals[topic] = arrivals
@@ -402,7 +407,7 @@ class Peer:
 class NodeUnderTest:
     """A RegisterNode spun by a MultiThreadedExecutor in its own context and thread."""
 
-    def __init__(self, *, parameters: Optional[Dict[str, Any]] = None,
+    def __init__(self, *, parameters: Optional[dict[str, Any]] = None,
                  registrar_factory=None, name: str = 'vrhcf_register', tf_tree=None,
                  tf_sink=None) -> None:
         from rclpy.parameter import Parameter
@@ -449,7 +454,7 @@ def running(**kwargs):
         under_test.close()
 
 
-def diagnostics_values(array_msg, task: str = 'registration') -> Dict[str, str]:
+def diagnostics_values(array_msg, task: str = 'registration') -> dict[str, str]:
     """Key values of the node's ``task`` status in a DiagnosticArray."""
     return {kv.key: kv.value for kv in diagnostics_status(array_msg, task).values}
 
@@ -462,7 +467,7 @@ def diagnostics_status(array_msg, task: str = 'registration'):
     raise KeyError(f'no {task!r} status in {[s.name for s in array_msg.status]}')
 
 
-def ros_env(**extra: str) -> Dict[str, str]:
+def ros_env(**extra: str) -> dict[str, str]:
     """Environment for a node subprocess: the session's domain, localhost only."""
     env = dict(os.environ)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -472,7 +477,7 @@ def ros_env(**extra: str) -> Dict[str, str]:
     return env
 
 
-def start_node_process(code: str, *, args: Optional[List[str]] = None) -> subprocess.Popen:
+def start_node_process(code: str, *, args: Optional[list[str]] = None) -> subprocess.Popen:
     """Run ``code`` (Python that calls vrhcf_ros.register_node.main) in a subprocess."""
     return subprocess.Popen([sys.executable, '-c', code, *(args or [])], env=ros_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -49,7 +49,12 @@ NODE_PARAMETERS: dict[str, Any] = {
     'preset': 'auto',
     'reliable_input': True,
     'publish_aligned_points': True,
-    'publish_tf': False,
+    # tf on, with the bag's own /tf_static (base_link -> camera_depth_optical_frame, base_link ->
+    # velodyne) intact: the calibration goes to a frame of its own (velodyne ->
+    # camera_depth_optical_frame_vrhcf on /tf_static once converged); the node refuses any edge
+    # that would give the camera frame a second parent.
+    'publish_tf': True,
+    'tf_child_frame': 'camera_depth_optical_frame_vrhcf',
     # The pipeline's own gate (converged: >= 10 inliers) is the one that matters for this
     # sensor pair; the node's default inlier ratio asks for 25 of 500 correspondences.
     'min_inliers': 10,
