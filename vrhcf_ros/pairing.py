@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Deque, Generic, Optional, Tuple, TypeVar
+from typing import Any, Generic, Optional, TypeVar
 
 T = TypeVar('T')
 
@@ -62,7 +62,7 @@ class ApproximateTimePairer(Generic[T]):
             raise ValueError(f'queue_size must be >= 1, got {queue_size}')
         self._slop_s = float(sync_slop_s)
         self._queue_size = int(queue_size)
-        self._buffers: dict[str, Deque[Tuple[float, T]]] = {SOURCE: deque(), TARGET: deque()}
+        self._buffers: dict[str, deque[tuple[float, T]]] = {SOURCE: deque(), TARGET: deque()}
         self._latest_s: dict[str, Optional[float]] = {SOURCE: None, TARGET: None}
         self.stats = PairerStats()
 
@@ -137,8 +137,8 @@ class ApproximateTimePairer(Generic[T]):
             buffer.popleft()
             self.stats.pruned += 1
 
-    def _closest(self, side: str, stamp_s: float) -> Optional[Tuple[int, Tuple[float, Any]]]:
-        best: Optional[Tuple[int, Tuple[float, Any]]] = None
+    def _closest(self, side: str, stamp_s: float) -> Optional[tuple[int, tuple[float, Any]]]:
+        best: Optional[tuple[int, tuple[float, Any]]] = None
         best_dt = float('inf')
         for index, entry in enumerate(self._buffers[side]):
             dt = abs(entry[0] - stamp_s)
