@@ -62,11 +62,11 @@ def main() -> int:
     if args.random_weights and config.descriptor.kind == 'network' and weights is None:
         import tempfile
 
-        from vrhcf_core.registrar import build_network
+        from vrhcf_core.network import network_for
         from vrhcf_core.weights import save_weights
 
         weights = tempfile.mktemp(suffix='.safetensors')
-        save_weights(build_network(config), weights, metadata={'note': 'random, timing only'})
+        save_weights(network_for(config), weights, metadata={'note': 'random, timing only'})
     source, target, T_gt = make_cloud_pair(args.points, args.seed)
     start = time.perf_counter()
     registrar = Registrar(config, device=args.device, weights=weights)

@@ -47,7 +47,10 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-__all__ = ['CylindricalConvNet', 'INPUT_TRANSFORMS', 'circular_pad_longitude']
+from vrhcf_core.config import NetworkConfig, RegistrationConfig
+
+__all__ = ['CylindricalConvNet', 'INPUT_TRANSFORMS', 'build_network', 'circular_pad_longitude',
+           'network_for']
 
 INPUT_TRANSFORMS = ('none', 'sqrt')
 # 'lat_lon' (the paper, SpinNet): max over the whole (Lat, Lon) map. 'longitude': max over
@@ -283,3 +286,19 @@ class CylindricalConvNet(nn.Module):
         else:
             x = self.latitude_head(x.amax(dim=3).flatten(1))  # (B, D * Lat) -> (B, D)
         return F.normalize(x, dim=1)
+
+
+def build_network(network: NetworkConfig, *, grid: tuple[int, int, int]) -> CylindricalConvNet:
+    """The 3DCCN that `network` describes, over a `grid` (R, Lat, Lon) input.
+
+    Random initial weights; `vrhcf_core.weights.load_weights` loads trained ones.
+    """
+    return CylindricalConvNet(grid=grid, channels_3d=network.channels_3d,
+                              channels_2d=network.channels_2d,
+                              descriptor_dim=network.descriptor_dim,
+                              input_transform=network.input_transform, pooling=network.pooling)
+
+
+def network_for(config: RegistrationConfig) -> CylindricalConvNet:
+    """The pipeline's 3DCCN: `build_network(config.network, grid=config.voxel_grid.grid)`."""
+    return build_network(config.network, grid=config.voxel_grid.grid)

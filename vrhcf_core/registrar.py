@@ -32,6 +32,8 @@ from vrhcf_core.descriptors import (
 from vrhcf_core.filtering import filter_correspondences
 from vrhcf_core.keypoints import sample_keypoints
 from vrhcf_core.matching import match_descriptors
+from vrhcf_core.network import network_for
+from vrhcf_core.network import network_for as build_network  # old name; training/loop.py uses it
 from vrhcf_core.pose import ransac_pose, refine_icp, weighted_svd
 from vrhcf_core.preprocess import InputError, preprocess_cloud, sanitize_points
 from vrhcf_core.scoring import (
@@ -131,18 +133,6 @@ def default_preset() -> str:
     return 'fast' if has_shipped_weights('fast') else 'handcrafted'
 
 
-def build_network(config: RegistrationConfig):
-    """The 3DCCN for `config` (random initial weights; load weights separately)."""
-    from vrhcf_core.network import CylindricalConvNet
-
-    return CylindricalConvNet(grid=config.voxel_grid.grid,
-                              channels_3d=config.network.channels_3d,
-                              channels_2d=config.network.channels_2d,
-                              descriptor_dim=config.network.descriptor_dim,
-                              input_transform=config.network.input_transform,
-                              pooling=config.network.pooling)
-
-
 def _load_model(config: RegistrationConfig, weights: Optional[Union[str, Path]], device: str):
     from vrhcf_core.weights import WeightsError, load_weights, shipped_weights_path
 
@@ -156,7 +146,7 @@ def _load_model(config: RegistrationConfig, weights: Optional[Union[str, Path]],
                 f"or use the 'handcrafted' preset, which needs no weights")
     else:
         path = Path(weights)
-    model = build_network(config)
+    model = network_for(config)
     load_weights(model, path)
     LOGGER.info('loaded 3DCCN weights %s', path)
     return model.to(device).eval()

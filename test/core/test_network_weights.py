@@ -8,7 +8,7 @@ from safetensors.torch import save_file
 import torch
 
 from vrhcf_core.config import RegistrationConfig
-from vrhcf_core.network import CylindricalConvNet
+from vrhcf_core.network import CylindricalConvNet, build_network, network_for
 from vrhcf_core.weights import (
     FORMAT_VERSION,
     WeightsError,
@@ -113,6 +113,19 @@ def test_builds_from_a_network_config_dataclass():
         'type': 'CylindricalConvNet', 'grid': [8, 8, 24], 'channels_3d': [8, 16, 32],
         'channels_2d': [32, 32], 'descriptor_dim': 32}
     json.dumps(a.architecture_signature())
+
+
+
+def test_build_network_unpacks_the_stage_config():
+    config = RegistrationConfig.preset('fast')
+    model = build_network(config.network, grid=config.voxel_grid.grid)
+    assert model.architecture_signature() == {
+        'type': 'CylindricalConvNet', 'grid': [8, 8, 24], 'channels_3d': [8, 16, 32],
+        'channels_2d': [32, 32], 'descriptor_dim': 32, 'input_transform': 'sqrt',
+        'pooling': 'longitude'}
+    assert network_for(config).architecture_signature() == model.architecture_signature()
+    paper = RegistrationConfig.preset('paper')
+    assert network_for(paper).grid == (15, 20, 40)  # (R, Lat, Lon) from the voxel grid
 
 
 @pytest.mark.parametrize('bad, field', [

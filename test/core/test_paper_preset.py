@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from vrhcf_core.config import ConfigError, KeypointConfig, RegistrationConfig
-from vrhcf_core.registrar import Registrar, build_network
+from vrhcf_core.network import network_for
+from vrhcf_core.registrar import Registrar
 from vrhcf_core.transforms import apply_transform, make_transform
 from vrhcf_core.weights import WeightsError, load_weights, save_weights
 
@@ -41,7 +42,7 @@ def random_paper_weights(tmp_path_factory):
     import torch
 
     torch.manual_seed(0)
-    model = build_network(RegistrationConfig.preset('paper'))
+    model = network_for(RegistrationConfig.preset('paper'))
     path = tmp_path_factory.mktemp('paper') / 'paper_random.safetensors'
     return save_weights(model, path, metadata={'preset': 'paper', 'trained_by': 'test'})
 
@@ -80,7 +81,7 @@ def test_paper_preset_runs_end_to_end_on_cpu_with_given_weights(random_paper_wei
 
 
 def test_paper_preset_refuses_weights_of_another_architecture(tmp_path):
-    fast_model = build_network(RegistrationConfig.preset('fast'))
+    fast_model = network_for(RegistrationConfig.preset('fast'))
     path = save_weights(fast_model, tmp_path / 'fast_like.safetensors')
     with pytest.raises(WeightsError):
         Registrar(_paper(), device='cpu', weights=path)
@@ -105,13 +106,13 @@ def test_one_training_step_of_the_paper_network_on_cpu(tmp_path):
     val = MinedPatches(mined.source[:8], mined.target[:8], mined.positions[:8], mined.group[:8])
 
     torch.manual_seed(0)
-    initial = build_network(config).state_dict()
+    initial = network_for(config).state_dict()
     output = tmp_path / 'paper.safetensors'
     opts = TrainOptions(preset='paper', epochs=1, batch_size=8, device='cpu', output=output,
                         max_steps_per_epoch=1, progress=False, seed=0)
     summary = train(opts, data=(mined, val))
     assert len(summary['history']) == 1 and np.isfinite(summary['history'][0]['loss'])
-    model = build_network(config)
+    model = network_for(config)
     meta = load_weights(model, output)
     assert meta['preset'] == 'paper' and meta['normalization'] == 'msn'
     changed = [name for name, tensor in model.state_dict().items()

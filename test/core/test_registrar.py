@@ -106,12 +106,12 @@ def test_network_preset_without_shipped_weights_refuses_clearly(tmp_path, monkey
 def test_network_preset_runs_with_explicit_weights(tmp_path):
     import torch
 
-    from vrhcf_core.registrar import build_network
+    from vrhcf_core.network import network_for
     from vrhcf_core.weights import save_weights
 
     config = RegistrationConfig.preset('fast')
     torch.manual_seed(0)
-    model = build_network(config)
+    model = network_for(config)
     path = tmp_path / 'random.safetensors'
     save_weights(model, path, metadata={'note': 'random init for a shape test'})
     registrar = Registrar(config, device='cpu', weights=path)

@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from vrhcf_core.config import RegistrationConfig
-from vrhcf_core.registrar import Registrar, build_network, default_preset
+from vrhcf_core.network import network_for
+from vrhcf_core.registrar import Registrar, default_preset
 from vrhcf_core.training.loss import describe_grids, evaluate_patch_matching
 from vrhcf_core.training.mining import mine_patches, simulated_pairs
 from vrhcf_core.weights import has_shipped_weights, load_weights, shipped_weights_path
@@ -43,7 +44,7 @@ def test_fast_weights_are_shipped_and_the_default():
     assert default_preset() == 'fast'
     registrar = Registrar(device='cpu')
     assert registrar.config.name == 'fast' and registrar.extractor.kind == 'network'
-    meta = load_weights(build_network(RegistrationConfig.preset('fast')),
+    meta = load_weights(network_for(RegistrationConfig.preset('fast')),
                         shipped_weights_path('fast'))
     assert meta['trained_by'] == 'vrhcf train' and meta['preset'] == 'fast'
 
@@ -61,10 +62,10 @@ def test_trained_descriptor_matches_held_out_patches(weights, normalization):
     config = RegistrationConfig.preset('fast').with_stage(
         voxel_grid={'normalization': normalization})
     held_out = _held_out(config)
-    trained = build_network(config)
+    trained = network_for(config)
     load_weights(trained, shipped_weights_path(weights))
     torch.manual_seed(0)
-    random_init = build_network(config)
+    random_init = network_for(config)
     scores = {name: _score(model, held_out) for name, model in
               (('trained', trained.eval()), ('random', random_init.eval()),
                ('handcrafted', None))}
@@ -86,9 +87,9 @@ def test_sphere_ablation_weights_are_shipped_and_benched():
 
     assert has_shipped_weights(SPHERE_ABLATION_WEIGHTS)
     config = RegistrationConfig.preset('fast').with_stage(voxel_grid={'normalization': 'sphere'})
-    meta = load_weights(build_network(config), shipped_weights_path(SPHERE_ABLATION_WEIGHTS))
+    meta = load_weights(network_for(config), shipped_weights_path(SPHERE_ABLATION_WEIGHTS))
     assert meta['normalization'] == 'sphere' and meta['trained_by'] == 'vrhcf train'
-    shipped = load_weights(build_network(config), shipped_weights_path('fast'))
+    shipped = load_weights(network_for(config), shipped_weights_path('fast'))
     assert shipped['normalization'] == 'msn'
     methods = dict(bench_methods(quick=True))
     ablation = methods['ablation fast sphere-norm (retrained)']

@@ -62,10 +62,10 @@ def test_loss_goes_down_in_a_few_dozen_steps(tiny_data, tmp_path):
     assert losses[-1] < 0.9 * losses[0], losses  # measured: 1.47 -> 1.19 in 40 steps
     assert (tmp_path / 'w.safetensors').is_file() and (tmp_path / 'w.csv').is_file()
     assert (tmp_path / 'w.png').is_file()
-    from vrhcf_core.registrar import build_network
+    from vrhcf_core.network import network_for
     from vrhcf_core.weights import load_weights
 
-    meta = load_weights(build_network(RegistrationConfig.preset('fast')),
+    meta = load_weights(network_for(RegistrationConfig.preset('fast')),
                         tmp_path / 'w.safetensors')
     assert meta['preset'] == 'fast' and int(meta['epoch']) >= 1
 
@@ -163,7 +163,7 @@ def test_train_cli_mixes_real_scans_and_adapts_with_resume(tmp_path, capsys):
 
     from vrhcf_core.cli import main
     from vrhcf_core.eval.scans import HELDOUT_SCANS
-    from vrhcf_core.registrar import build_network
+    from vrhcf_core.network import network_for
     from vrhcf_core.weights import load_weights
 
     scans = tmp_path / 'scans'
@@ -178,7 +178,7 @@ def test_train_cli_mixes_real_scans_and_adapts_with_resume(tmp_path, capsys):
               '--sim-partial-share', '1.0', '--real', str(scans), '--real-variants',
               'density,sfm', '--real-pairs-per-scan', '1']
     assert main([*common, '--output', str(tmp_path / 'w.safetensors')]) == 0
-    network = build_network(RegistrationConfig.preset('fast'))
+    network = network_for(RegistrationConfig.preset('fast'))
     meta = load_weights(network, tmp_path / 'w.safetensors')
     assert meta['real_scans'] == 'my_scan'  # the held-out scan is not in the training data
     assert meta['real_variants'] == 'density,sfm' and meta['sim_partial_share'] == '1.0'
