@@ -49,9 +49,10 @@ import math
 import numpy as np
 import torch
 
+from vrhcf_core.config import FilterConfig
 from vrhcf_core.pose import weighted_svd_batched
 
-__all__ = ['FILTER_METHODS', 'filter_correspondences', 'hierarchical_layers']
+__all__ = ['FILTER_METHODS', 'filter_correspondences', 'filter_from_config', 'hierarchical_layers']
 
 FILTER_METHODS = ('hcf', 'hcf_layers', 'seeded', 'sc2', 'none')
 _SEED_CHUNK = 256  # seeds processed together by 'seeded'
@@ -505,3 +506,17 @@ def filter_correspondences(
         order = torch.argsort(keep)
         return (keep[order].to(torch.int64).cpu().numpy(),
                 weights[order].to(torch.float32).cpu().numpy())
+
+
+def filter_from_config(
+    source_pts: np.ndarray,
+    target_pts: np.ndarray,
+    filtering: FilterConfig,
+    *,
+    device: str | torch.device = 'cpu',
+) -> tuple[np.ndarray, np.ndarray]:
+    """`filter_correspondences` with the options of `filtering`: ``(keep, weights)``."""
+    return filter_correspondences(source_pts, target_pts, method=filtering.method,
+                                  num_layers=filtering.num_layers,
+                                  keep_ratio=filtering.keep_ratio, sigma_d_m=filtering.sigma_d_m,
+                                  device=device)

@@ -16,7 +16,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ['MATCHING_METHODS', 'match_descriptors']
+from vrhcf_core.config import MatchingConfig
+
+__all__ = ['MATCHING_METHODS', 'match_descriptors', 'match_from_config']
 
 MATCHING_METHODS = ('scg', 'mnn', 'nn')
 DEFAULT_TEMPERATURE = 0.1
@@ -153,3 +155,16 @@ def match_descriptors(
                 source_idx, target_idx, scores = source_idx[keep], target_idx[keep], scores[keep]
         pairs = torch.stack([source_idx, target_idx], dim=1).to(torch.int64)
         return pairs.cpu().numpy(), scores.to(torch.float32).cpu().numpy()
+
+
+def match_from_config(
+    source_desc: np.ndarray,
+    target_desc: np.ndarray,
+    matching: MatchingConfig,
+    *,
+    device: str | torch.device = 'cpu',
+) -> tuple[np.ndarray, np.ndarray]:
+    """`match_descriptors` with the options of `matching` (its `top_k` 0: as many as Ks)."""
+    return match_descriptors(source_desc, target_desc, method=matching.method,
+                             top_k=matching.top_k or None, temperature=matching.temperature,
+                             device=device)

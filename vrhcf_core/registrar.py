@@ -29,9 +29,9 @@ from vrhcf_core.descriptors import (
     describe_keypoints,
     resolve_device,
 )
-from vrhcf_core.filtering import filter_correspondences
+from vrhcf_core.filtering import filter_from_config
 from vrhcf_core.keypoints import sample_keypoints
-from vrhcf_core.matching import match_descriptors
+from vrhcf_core.matching import match_from_config
 from vrhcf_core.network import network_for
 from vrhcf_core.network import network_for as build_network  # old name; training/loop.py uses it
 from vrhcf_core.pose import ransac_pose, refine_icp, weighted_svd
@@ -288,18 +288,13 @@ class Registrar:
         source_desc, target_desc = source.descriptors, target.descriptors  # (Ks, D), (Kt, D)
 
         start = time.perf_counter()
-        m = cfg.matching
-        pairs, scores = match_descriptors(source_desc, target_desc, method=m.method,
-                                          top_k=m.top_k or len(source_kp),
-                                          temperature=m.temperature, device=self.device)
+        pairs, scores = match_from_config(source_desc, target_desc, cfg.matching,
+                                          device=self.device)
         timings['matching'] = time.perf_counter() - start
         corr_source, corr_target = source_kp[pairs[:, 0]], target_kp[pairs[:, 1]]  # (C, 3)
 
         start = time.perf_counter()
-        f = cfg.filtering
-        keep, weights = filter_correspondences(corr_source, corr_target, method=f.method,
-                                               num_layers=f.num_layers, keep_ratio=f.keep_ratio,
-                                               sigma_d_m=f.sigma_d_m)
+        keep, weights = filter_from_config(corr_source, corr_target, cfg.filtering)
         timings['filtering'] = time.perf_counter() - start
         kept_mask = np.zeros(len(pairs), dtype=bool)
         kept_mask[keep] = True
@@ -360,10 +355,7 @@ class Registrar:
         rest = ~inlier_mask(corr_source, corr_target, T, threshold_m=2.0 * threshold)
         if rest.sum() < max(cfg.acceptance.min_inliers, 3):
             return 0
-        f = cfg.filtering
-        keep, weights = filter_correspondences(corr_source[rest], corr_target[rest],
-                                               method=f.method, num_layers=f.num_layers,
-                                               keep_ratio=f.keep_ratio, sigma_d_m=f.sigma_d_m)
+        keep, weights = filter_from_config(corr_source[rest], corr_target[rest], cfg.filtering)
         if len(keep) < 3:
             return 0
         try:
