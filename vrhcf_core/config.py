@@ -165,12 +165,29 @@ class MatchingConfig:
 
 @dataclass(frozen=True)
 class FilterConfig:
+    """Correspondence filtering; filtering.py's module docstring describes each method and
+    option. The defaults are the values the filter has always run with (the authors' where their
+    code has one: consensus sets of 200 filtered by 0.5 down to 15, 8000 correspondences, NMS at
+    0.1 m, 20 refinement iterations)."""
+
     # 'hcf' (paper's hierarchy + consensus extension) | 'hcf_layers' (the paper's G^L -> SVD)
     # | 'seeded' (authors' code) | 'sc2' | 'none' (filtering.py)
     method: str = 'hcf'
     num_layers: int = 3
     keep_ratio: float = 0.8
-    sigma_d_m: float = 0.1
+    sigma_d_m: float = 0.1  # length-consistency threshold of the compatibility matrices
+    min_keep: int = 10  # a layer never prunes below this many correspondences
+    inlier_threshold_m: float = 0.1  # a hypothesis' inlier radius (choice, refinement, labels)
+    refine_iterations: int = 20  # reweighted SVD rounds on the best hypothesis (0 = none)
+    nms_radius_m: float = 0.1  # seeds suppress each other within this (source positions)
+    num_seeds: int = 100  # hcf / sc2: seeds of the consensus step
+    consensus_size: int = 30  # hcf / sc2: second-order partners per seed
+    seed_ratio: float = 0.2  # seeded: at most this share of the correspondences seeds
+    seed_consensus_size: int = 200  # seeded: consensus set per seed
+    seed_filter_ratio: float = 0.5  # seeded: each round keeps this share of the set
+    seed_final_size: int = 15  # seeded: rounds stop at this set size
+    max_correspondences: int = 8000  # seeded: only the first ones seed (all are labelled)
+    power_iterations: int = 10  # seeded: power iterations of the leading eigenvector
 
     def __post_init__(self) -> None:
         _choice(self.method, 'filtering.method', ('hcf', 'hcf_layers', 'seeded', 'sc2', 'none'))
@@ -178,6 +195,20 @@ class FilterConfig:
         _check(0.0 < self.keep_ratio <= 1.0, 'keep_ratio',
                f'must be in (0, 1], got {self.keep_ratio}')
         _check(self.sigma_d_m > 0.0, 'sigma_d_m', f'must be > 0, got {self.sigma_d_m}')
+        for name in ('inlier_threshold_m', 'nms_radius_m'):
+            value = getattr(self, name)
+            _check(math.isfinite(value) and value > 0.0, f'filtering.{name}',
+                   f'must be finite and > 0, got {value}')
+        for name in ('min_keep', 'num_seeds', 'consensus_size', 'seed_consensus_size',
+                     'seed_final_size', 'max_correspondences', 'power_iterations'):
+            value = getattr(self, name)
+            _check(value >= 1, f'filtering.{name}', f'must be >= 1, got {value}')
+        _check(self.refine_iterations >= 0, 'filtering.refine_iterations',
+               f'must be >= 0, got {self.refine_iterations}')
+        _check(0.0 < self.seed_ratio <= 1.0, 'filtering.seed_ratio',
+               f'must be in (0, 1], got {self.seed_ratio}')
+        _check(0.0 < self.seed_filter_ratio < 1.0, 'filtering.seed_filter_ratio',
+               f'must be in (0, 1), got {self.seed_filter_ratio}')
 
 
 @dataclass(frozen=True)

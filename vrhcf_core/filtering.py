@@ -516,7 +516,13 @@ def filter_from_config(
     device: str | torch.device = 'cpu',
 ) -> tuple[np.ndarray, np.ndarray]:
     """`filter_correspondences` with the options of `filtering`: ``(keep, weights)``."""
-    return filter_correspondences(source_pts, target_pts, method=filtering.method,
-                                  num_layers=filtering.num_layers,
-                                  keep_ratio=filtering.keep_ratio, sigma_d_m=filtering.sigma_d_m,
-                                  device=device)
+    f = filtering
+    return filter_correspondences(
+        source_pts, target_pts, method=f.method, num_layers=f.num_layers,
+        keep_ratio=f.keep_ratio, sigma_d_m=f.sigma_d_m, min_keep=f.min_keep,
+        inlier_threshold_m=f.inlier_threshold_m, num_seeds=f.num_seeds,
+        consensus_size=f.consensus_size, nms_radius_m=f.nms_radius_m,
+        refine_iterations=f.refine_iterations, seed_ratio=f.seed_ratio,
+        seed_consensus_size=f.seed_consensus_size, seed_filter_ratio=f.seed_filter_ratio,
+        seed_final_size=f.seed_final_size, max_correspondences=f.max_correspondences,
+        power_iterations=f.power_iterations, device=device)

@@ -294,7 +294,8 @@ class Registrar:
         corr_source, corr_target = source_kp[pairs[:, 0]], target_kp[pairs[:, 1]]  # (C, 3)
 
         start = time.perf_counter()
-        keep, weights = filter_from_config(corr_source, corr_target, cfg.filtering)
+        keep, weights = filter_from_config(corr_source, corr_target, cfg.filtering,
+                                           device=self.device)
         timings['filtering'] = time.perf_counter() - start
         kept_mask = np.zeros(len(pairs), dtype=bool)
         kept_mask[keep] = True
@@ -355,7 +356,8 @@ class Registrar:
         rest = ~inlier_mask(corr_source, corr_target, T, threshold_m=2.0 * threshold)
         if rest.sum() < max(cfg.acceptance.min_inliers, 3):
             return 0
-        keep, weights = filter_from_config(corr_source[rest], corr_target[rest], cfg.filtering)
+        keep, weights = filter_from_config(corr_source[rest], corr_target[rest], cfg.filtering,
+                                           device=self.device)
         if len(keep) < 3:
             return 0
         try:

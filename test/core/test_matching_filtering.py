@@ -1,12 +1,16 @@
 """Descriptor matching (SCG, MNN, NN) and correspondence filtering (HCF, seeded, SC2, none)."""
+import dataclasses
+import inspect
+
 import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from vrhcf_core import matching
+from vrhcf_core import filtering, matching
+from vrhcf_core.config import ConfigError, FilterConfig, MatchingConfig
 from vrhcf_core.eval.metrics import registration_errors
-from vrhcf_core.filtering import filter_correspondences, hierarchical_layers
-from vrhcf_core.matching import match_descriptors
+from vrhcf_core.filtering import filter_correspondences, filter_from_config, hierarchical_layers
+from vrhcf_core.matching import match_descriptors, match_from_config
 from vrhcf_core.pose import weighted_svd
 from vrhcf_core.transforms import apply_transform, random_transform
 
@@ -258,3 +262,70 @@ def test_filter_rejects_bad_input(rng):
         filter_correspondences(points, points[:5])
     with pytest.raises(ValueError, match='finite'):
         filter_correspondences(np.full((10, 3), np.nan), points)
+
+
+# --------------------------------------------------------------------------- stage configs
+
+
+def _keyword_defaults(function) -> dict:
+    return {name: p.default for name, p in inspect.signature(function).parameters.items()
+            if p.kind is inspect.Parameter.KEYWORD_ONLY and name != 'device'}
+
+
+def test_filter_config_exposes_every_knob_with_the_filters_default():
+    # The defaults are the ones the registrar ran the filter with before the knobs moved into
+    # FilterConfig, so presets register exactly as before.
+    assert dataclasses.asdict(FilterConfig()) == _keyword_defaults(filter_correspondences)
+
+
+def test_filter_from_config_forwards_every_field_and_the_device(monkeypatch):
+    config = FilterConfig(
+        method='seeded', num_layers=2, keep_ratio=0.7, sigma_d_m=0.05, min_keep=12,
+        inlier_threshold_m=0.08, refine_iterations=5, nms_radius_m=0.2, num_seeds=50,
+        consensus_size=20, seed_ratio=0.3, seed_consensus_size=100, seed_filter_ratio=0.4,
+        seed_final_size=10, max_correspondences=4000, power_iterations=7)
+    calls = []
+    monkeypatch.setattr(filtering, 'filter_correspondences',
+                        lambda source, target, **kwargs: calls.append(kwargs))
+    filter_from_config(np.zeros((5, 3)), np.zeros((5, 3)), config, device='cuda:1')
+    assert calls == [{**dataclasses.asdict(config), 'device': 'cuda:1'}]
+
+
+def test_filter_from_config_equals_the_keyword_call(rng):
+    source, target, _, _ = _outlier_correspondences(rng, count=600, outlier_fraction=0.8)
+    for config in (FilterConfig(), FilterConfig(inlier_threshold_m=0.03, consensus_size=10)):
+        keep, weights = filter_from_config(source, target, config)
+        expected_keep, expected_weights = filter_correspondences(
+            source, target, inlier_threshold_m=config.inlier_threshold_m,
+            consensus_size=config.consensus_size)
+        np.testing.assert_array_equal(keep, expected_keep)
+        np.testing.assert_array_equal(weights, expected_weights)
+
+
+@pytest.mark.parametrize('kwargs, field', [
+    ({'nms_radius_m': 0.0}, 'nms_radius_m'),
+    ({'inlier_threshold_m': float('inf')}, 'inlier_threshold_m'),
+    ({'consensus_size': 0}, 'consensus_size'),
+    ({'max_correspondences': 0}, 'max_correspondences'),
+    ({'refine_iterations': -1}, 'refine_iterations'),
+    ({'seed_ratio': 1.5}, 'seed_ratio'),
+    ({'seed_filter_ratio': 1.0}, 'seed_filter_ratio'),
+    ({'method': 'ransac'}, 'filtering.method'),
+])
+def test_filter_config_validation_names_the_field(kwargs, field):
+    with pytest.raises(ConfigError, match=field):
+        FilterConfig(**kwargs)
+
+
+def test_match_from_config_equals_the_keyword_call(rng):
+    source, target, _ = _permuted_descriptors(rng, count=120)
+    for config, kwargs in ((MatchingConfig(), {}),  # top_k 0: as many as source keypoints
+                           (MatchingConfig(method='mnn', top_k=50),
+                            {'method': 'mnn', 'top_k': 50}),
+                           (MatchingConfig(top_k=30, temperature=0.5),
+                            {'top_k': 30, 'temperature': 0.5})):
+        pairs, scores = match_from_config(source, target, config)
+        expected_pairs, expected_scores = match_descriptors(source, target, **kwargs)
+        np.testing.assert_array_equal(pairs, expected_pairs)
+        np.testing.assert_array_equal(scores, expected_scores)
+    assert len(match_from_config(source, target, MatchingConfig())[0]) == 120
