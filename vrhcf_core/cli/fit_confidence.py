@@ -42,6 +42,9 @@ def add_arguments(parser) -> None:
     parser.add_argument('--device', default='auto')
     parser.add_argument('--sim-pairs', type=int, default=120,
                         help='simulated calibration pairs (half of them partial overlap)')
+    parser.add_argument('--sim-root', action='append', default=None,
+                        help='read simulated pairs written by `vrhcf simulate` here instead of '
+                             'simulating --sim-pairs now (repeatable)')
     parser.add_argument('--overlap', type=float, nargs=2, default=(0.1, 0.6),
                         metavar=('MIN', 'MAX'), help='overlap range of the partial pairs')
     parser.add_argument('--real', default=None,
@@ -98,7 +101,12 @@ def run(args) -> int:
     # the fit reads evidence, not the verdict: accept everything so no result is cut short
     config = replace(config, acceptance=replace(config.acceptance, min_confidence=0.0))
     registrar = Registrar(config, device=args.device, weights=args.weights)
-    pairs = _sim_pairs(args.sim_pairs, seed=args.seed, overlap=tuple(args.overlap))
+    if args.sim_root:
+        from vrhcf_core.eval.datasets import ThreeDCSRDataset
+
+        pairs = [pair for root in args.sim_root for pair in ThreeDCSRDataset(root)]
+    else:
+        pairs = _sim_pairs(args.sim_pairs, seed=args.seed, overlap=tuple(args.overlap))
     if args.real:
         pairs += _real_pairs(args.real, pairs_per_scan=args.real_seeds, seed=args.seed,
                              overlap=tuple(args.overlap))
@@ -111,7 +119,8 @@ def run(args) -> int:
         'command': (f'vrhcf fit-confidence --preset {args.preset} --sim-pairs {args.sim_pairs} '
                     f'--overlap {args.overlap[0]} {args.overlap[1]} --seed {args.seed} '
                     f'--l2 {args.l2}'
-                    + (f' --real SCANS_DIR --real-seeds {args.real_seeds}' if args.real else '')),
+                    + (f' --real SCANS_DIR --real-seeds {args.real_seeds}' if args.real else '')
+                    + ''.join(f' --sim-root {Path(r).name}' for r in args.sim_root or [])),
         'weights': args.weights or f'shipped {config.weights_preset or config.name}',
         'pairs': len(samples),
         'success_rate': float(np.mean([s.success for s in samples])) if samples else 0.0,
