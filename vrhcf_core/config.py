@@ -16,10 +16,24 @@ from typing import Any, Optional
 from vrhcf_core.errors import VrhcfError
 
 __all__ = [
-    'AcceptanceConfig', 'ConfigError', 'DescriptorConfig', 'FilterConfig', 'KeypointConfig',
-    'MatchingConfig', 'NetworkConfig', 'PatchConfig', 'PoseConfig', 'PreprocessConfig',
-    'PRESETS', 'RegistrationConfig', 'VoxelGridConfig',
+    'AcceptanceConfig', 'ConfigError', 'DESCRIPTOR_KINDS', 'DescriptorConfig', 'FILTER_METHODS',
+    'FilterConfig', 'INPUT_TRANSFORMS', 'KEYPOINT_METHODS', 'KeypointConfig', 'MATCHING_METHODS',
+    'MatchingConfig', 'NORMALIZATION_METHODS', 'NetworkConfig', 'POOLINGS', 'POSE_METHODS',
+    'PatchConfig', 'PoseConfig', 'PreprocessConfig', 'PRESETS', 'RegistrationConfig',
+    'VoxelGridConfig',
 ]
+
+# The method names of the stages, defined here once: the configs validate against them and the
+# stage modules (which import them from here, as this module imports no torch) check their own
+# arguments against the same tuples. What each name means is documented in its stage module.
+KEYPOINT_METHODS = ('fps', 'random')  # keypoints.py
+NORMALIZATION_METHODS = ('msn', 'sphere', 'none')  # voxelization.py
+INPUT_TRANSFORMS = ('none', 'sqrt')  # network.py
+POOLINGS = ('lat_lon', 'longitude')  # network.py
+DESCRIPTOR_KINDS = ('network', 'handcrafted', 'fpfh')  # descriptors.py
+MATCHING_METHODS = ('scg', 'mnn', 'nn')  # matching.py
+FILTER_METHODS = ('hcf', 'hcf_layers', 'seeded', 'sc2', 'none')  # filtering.py
+POSE_METHODS = ('svd', 'ransac')  # pose.py
 
 
 class ConfigError(VrhcfError):
@@ -79,7 +93,7 @@ class KeypointConfig:
 
     def __post_init__(self) -> None:
         _check(self.num_keypoints >= 3, 'num_keypoints', f'must be >= 3, got {self.num_keypoints}')
-        _choice(self.method, 'keypoints.method', ('fps', 'random'))
+        _choice(self.method, 'keypoints.method', KEYPOINT_METHODS)
         _check(self.spacing_m >= 0.0, 'spacing_m', f'must be >= 0, got {self.spacing_m}')
         _check(3 <= self.min_keypoints <= self.num_keypoints, 'min_keypoints',
                f'must be in [3, num_keypoints={self.num_keypoints}], got {self.min_keypoints}')
@@ -108,7 +122,7 @@ class VoxelGridConfig:
     def __post_init__(self) -> None:
         for name in ('num_longitude', 'num_latitude', 'num_radial'):
             _check(getattr(self, name) >= 2, name, f'must be >= 2, got {getattr(self, name)}')
-        _choice(self.normalization, 'voxel_grid.normalization', ('msn', 'sphere', 'none'))
+        _choice(self.normalization, 'voxel_grid.normalization', NORMALIZATION_METHODS)
 
     @property
     def grid(self) -> tuple[int, int, int]:
@@ -127,8 +141,8 @@ class NetworkConfig:
     pooling: str = 'lat_lon'  # 'lat_lon' (paper) | 'longitude' (keeps latitude; network.py)
 
     def __post_init__(self) -> None:
-        _choice(self.input_transform, 'network.input_transform', ('none', 'sqrt'))
-        _choice(self.pooling, 'network.pooling', ('lat_lon', 'longitude'))
+        _choice(self.input_transform, 'network.input_transform', INPUT_TRANSFORMS)
+        _choice(self.pooling, 'network.pooling', POOLINGS)
         object.__setattr__(self, 'channels_3d', tuple(int(c) for c in self.channels_3d))
         object.__setattr__(self, 'channels_2d', tuple(int(c) for c in self.channels_2d))
         _check(len(self.channels_3d) >= 1 and min(self.channels_3d) > 0, 'channels_3d',
@@ -147,7 +161,7 @@ class DescriptorConfig:
     batch_size: int = 256
 
     def __post_init__(self) -> None:
-        _choice(self.kind, 'descriptor.kind', ('network', 'handcrafted', 'fpfh'))
+        _choice(self.kind, 'descriptor.kind', DESCRIPTOR_KINDS)
         _check(self.batch_size >= 1, 'batch_size', f'must be >= 1, got {self.batch_size}')
 
 
@@ -158,7 +172,7 @@ class MatchingConfig:
     temperature: float = 0.1
 
     def __post_init__(self) -> None:
-        _choice(self.method, 'matching.method', ('scg', 'mnn', 'nn'))
+        _choice(self.method, 'matching.method', MATCHING_METHODS)
         _check(self.top_k >= 0, 'top_k', f'must be >= 0, got {self.top_k}')
         _check(self.temperature > 0.0, 'temperature', f'must be > 0, got {self.temperature}')
 
@@ -190,7 +204,7 @@ class FilterConfig:
     power_iterations: int = 10  # seeded: power iterations of the leading eigenvector
 
     def __post_init__(self) -> None:
-        _choice(self.method, 'filtering.method', ('hcf', 'hcf_layers', 'seeded', 'sc2', 'none'))
+        _choice(self.method, 'filtering.method', FILTER_METHODS)
         _check(self.num_layers >= 1, 'num_layers', f'must be >= 1, got {self.num_layers}')
         _check(0.0 < self.keep_ratio <= 1.0, 'keep_ratio',
                f'must be in (0, 1], got {self.keep_ratio}')
@@ -222,7 +236,7 @@ class PoseConfig:
     icp_max_iterations: int = 30
 
     def __post_init__(self) -> None:
-        _choice(self.method, 'pose.method', ('svd', 'ransac'))
+        _choice(self.method, 'pose.method', POSE_METHODS)
         _check(self.inlier_threshold_m > 0.0, 'inlier_threshold_m',
                f'must be > 0, got {self.inlier_threshold_m}')
         _check(self.ransac_max_iterations >= 1, 'ransac_max_iterations',

@@ -49,12 +49,11 @@ import math
 import numpy as np
 import torch
 
-from vrhcf_core.config import FilterConfig
+from vrhcf_core.config import FILTER_METHODS, FilterConfig
 from vrhcf_core.pose import weighted_svd_batched
 
 __all__ = ['FILTER_METHODS', 'filter_correspondences', 'filter_from_config', 'hierarchical_layers']
 
-FILTER_METHODS = ('hcf', 'hcf_layers', 'seeded', 'sc2', 'none')
 _SEED_CHUNK = 256  # seeds processed together by 'seeded'
 
 

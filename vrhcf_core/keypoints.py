@@ -10,17 +10,15 @@ import math
 
 import numpy as np
 
+from vrhcf_core.config import KEYPOINT_METHODS
 from vrhcf_core.preprocess import InputError, RngLike, as_generator
 
 __all__ = ['KEYPOINT_METHODS', 'sample_keypoints']
-
-KEYPOINT_METHODS = ('fps', 'random')
 
 
 def _kdline_height(num_points: int) -> int:
     # fpsample's guidance: bucket size 2**h; h=3 for small, 5-7 medium, 9 large workloads.
     return int(min(9, max(3, round(math.log2(max(num_points, 2)) - 7))))
-
 
 
 def sample_keypoints(

@@ -16,11 +16,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from vrhcf_core.config import MatchingConfig
+from vrhcf_core.config import MATCHING_METHODS, MatchingConfig
 
 __all__ = ['MATCHING_METHODS', 'match_descriptors', 'match_from_config']
 
-MATCHING_METHODS = ('scg', 'mnn', 'nn')
 DEFAULT_TEMPERATURE = 0.1
 _BLOCK_ELEMENTS = 1 << 22  # 4 M float32 entries = 16 MB per block
 # exp(-2 / T) stays above float32's smallest normal (1.2e-38) for T >= 2 / 87.

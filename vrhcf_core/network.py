@@ -47,16 +47,15 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from vrhcf_core.config import NetworkConfig, RegistrationConfig
+from vrhcf_core.config import INPUT_TRANSFORMS, POOLINGS, NetworkConfig, RegistrationConfig
 
-__all__ = ['CylindricalConvNet', 'INPUT_TRANSFORMS', 'build_network', 'circular_pad_longitude',
-           'network_for']
+__all__ = ['CylindricalConvNet', 'INPUT_TRANSFORMS', 'POOLINGS', 'build_network',
+           'circular_pad_longitude', 'network_for']
 
-INPUT_TRANSFORMS = ('none', 'sqrt')
-# 'lat_lon' (the paper, SpinNet): max over the whole (Lat, Lon) map. 'longitude': max over
-# longitude only (the LRF's ambiguous axis), then a linear layer over (D x Lat): the latitude,
-# measured from the LRF's stable normal axis, stays in the descriptor.
-POOLINGS = ('lat_lon', 'longitude')
+# INPUT_TRANSFORMS: 'none' | 'sqrt' (evens out dense and sparse voxels before the first layer).
+# POOLINGS: 'lat_lon' (the paper, SpinNet): max over the whole (Lat, Lon) map. 'longitude': max
+# over longitude only (the LRF's ambiguous axis), then a linear layer over (D x Lat): the
+# latitude, measured from the LRF's stable normal axis, stays in the descriptor.
 
 # Authors' layout of the 2D stage: kernel 3 in the body, kernel 2 in the head and projection.
 _BODY_KERNEL = 3

@@ -9,10 +9,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from vrhcf_core.config import POSE_METHODS, PoseConfig
+
 if TYPE_CHECKING:
     import torch
 
-__all__ = ['count_inliers', 'ransac_pose', 'refine_icp', 'weighted_svd', 'weighted_svd_batched']
+__all__ = ['POSE_METHODS', 'count_inliers', 'pose_from_config', 'ransac_pose', 'refine_icp',
+           'weighted_svd', 'weighted_svd_batched']
 
 
 def _check_pairs(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -243,3 +246,27 @@ def refine_icp(
     )
     return (np.array(result.transformation, dtype=np.float64), float(result.fitness),
             float(result.inlier_rmse))
+
+
+def pose_from_config(
+    source: np.ndarray,
+    target: np.ndarray,
+    weights: np.ndarray | None,
+    pose: PoseConfig,
+    *,
+    seed: int | None = None,
+) -> np.ndarray:
+    """T_target_source (4, 4) from correspondences (C, 3) by `pose.method`.
+
+    'svd': `weighted_svd` with `weights` (C,); 'ransac': `ransac_pose` with the config's inlier
+    threshold, iterations and confidence (`weights` unused, `seed` fixes the draw). Raises
+    ``ValueError`` where those do (fewer than 3 correspondences, degenerate weights).
+    """
+    if pose.method not in POSE_METHODS:
+        raise ValueError(f'pose.method must be one of {POSE_METHODS}, got {pose.method!r}')
+    if pose.method == 'ransac':
+        T, _ = ransac_pose(source, target, max_correspondence_distance=pose.inlier_threshold_m,
+                           max_iterations=pose.ransac_max_iterations,
+                           confidence=pose.ransac_confidence, seed=seed)
+        return T
+    return weighted_svd(source, target, weights)

@@ -34,7 +34,7 @@ from vrhcf_core.keypoints import sample_keypoints
 from vrhcf_core.matching import match_from_config
 from vrhcf_core.network import network_for
 from vrhcf_core.network import network_for as build_network  # old name; training/loop.py uses it
-from vrhcf_core.pose import ransac_pose, refine_icp, weighted_svd
+from vrhcf_core.pose import pose_from_config, refine_icp, weighted_svd
 from vrhcf_core.preprocess import InputError, preprocess_cloud, sanitize_points
 from vrhcf_core.scoring import (
     ConfidenceModel,
@@ -392,13 +392,7 @@ class Registrar:
         if len(source) < 3:
             return np.eye(4), f'only {len(source)} correspondences survived filtering (need 3)'
         try:
-            if pose.method == 'ransac':
-                T, _ = ransac_pose(source, target,
-                                   max_correspondence_distance=pose.inlier_threshold_m,
-                                   max_iterations=pose.ransac_max_iterations,
-                                   confidence=pose.ransac_confidence, seed=self.config.seed)
-            else:
-                T = weighted_svd(source, target, weights)
+            T = pose_from_config(source, target, weights, pose, seed=self.config.seed)
         except ValueError as exc:  # degenerate geometry (collinear, zero weights)
             return np.eye(4), f'pose estimation failed: {exc}'
         if not np.all(np.isfinite(T)):

@@ -44,11 +44,10 @@ import math
 
 import numpy as np
 
+from vrhcf_core.config import NORMALIZATION_METHODS
 from vrhcf_core.preprocess import InputError
 
 __all__ = ['NORMALIZATION_METHODS', 'spherical_voxelize', 'normalize_grid']
-
-NORMALIZATION_METHODS = ('msn', 'sphere', 'none')
 
 # Points per bincount call: bounds the temporaries (8 corners x int64 index + float weight).
 _CHUNK_POINTS = 1 << 19

@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from vrhcf_core.config import PoseConfig
 from vrhcf_core.eval.metrics import registration_errors
-from vrhcf_core.pose import count_inliers, ransac_pose, refine_icp, weighted_svd
+from vrhcf_core.pose import count_inliers, pose_from_config, ransac_pose, refine_icp, weighted_svd
 from vrhcf_core.transforms import apply_transform, make_transform, random_transform
 
 
@@ -115,6 +116,23 @@ def test_ransac_is_deterministic_with_seed(rng):
                                         seed=11)
         np.testing.assert_array_equal(again, first)
         np.testing.assert_array_equal(again_mask, first_mask)
+
+
+
+def test_pose_from_config_runs_the_configured_method(rng):
+    source, target, _, _ = _pairs_with_outliers(rng, 400, 0.5)
+    weights = rng.uniform(0.1, 1.0, 400)
+    np.testing.assert_array_equal(
+        pose_from_config(source, target, weights, PoseConfig(method='svd')),
+        weighted_svd(source, target, weights))
+    ransac = PoseConfig(method='ransac', inlier_threshold_m=0.05, ransac_max_iterations=2000,
+                        ransac_confidence=0.99)
+    expected, _ = ransac_pose(source, target, max_correspondence_distance=0.05,
+                              max_iterations=2000, confidence=0.99, seed=5)
+    np.testing.assert_array_equal(pose_from_config(source, target, None, ransac, seed=5),
+                                  expected)
+    with pytest.raises(ValueError, match='at least 3'):
+        pose_from_config(source[:2], target[:2], None, PoseConfig())
 
 
 def test_ransac_rejects_too_few_correspondences():

@@ -179,3 +179,29 @@ def test_with_stage_changes_only_that_stage():
     assert changed.matching.method == 'mnn'
     assert changed.filtering == base.filtering and base.matching.method == 'scg'
     assert RegistrationConfig.from_dict(changed.to_dict()) == changed
+
+
+def test_method_names_are_defined_once_in_config_without_torch():
+    import subprocess
+    import sys
+
+    from vrhcf_core import config, filtering, keypoints, matching, network, pose, voxelization
+
+    assert keypoints.KEYPOINT_METHODS is config.KEYPOINT_METHODS
+    assert voxelization.NORMALIZATION_METHODS is config.NORMALIZATION_METHODS
+    assert network.INPUT_TRANSFORMS is config.INPUT_TRANSFORMS
+    assert network.POOLINGS is config.POOLINGS
+    assert matching.MATCHING_METHODS is config.MATCHING_METHODS
+    assert filtering.FILTER_METHODS is config.FILTER_METHODS
+    assert pose.POSE_METHODS is config.POSE_METHODS
+    # The configs accept exactly those names.
+    for method in config.FILTER_METHODS:
+        assert config.FilterConfig(method=method).method == method
+    with pytest.raises(ConfigError, match='descriptor.kind'):
+        config.DescriptorConfig(kind='spin')
+    # config.py (and the numpy-only stages) stay free of torch: the CLI parses configs cheaply.
+    code = ('import sys, vrhcf_core.config, vrhcf_core.keypoints, vrhcf_core.voxelization; '
+            'print("torch" in sys.modules)')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == 'False'
