@@ -145,8 +145,8 @@ def test_make_bag_kinect_sfm(tmp_path):
         source, target = pair.load()
         assert len(target) > 10_000 and len(source) > 100
         # The SfM map is the room in world coordinates: the ground truth is the camera pose.
+        from vrhcf_core.sim import make_scene
         from vrhcf_core.sim.rig import Rig, Trajectory
-        from vrhcf_core.sim.scene import make_scene
 
         expected = Trajectory.from_scene(make_scene(2)).pose_at(0.0) @ Rig().T_base_camera
         assert np.allclose(pair.T_target_source, expected, atol=1e-5)

@@ -259,6 +259,14 @@ class BagPair:
         """Stamp difference between the two clouds (s)."""
         return abs(self.source_stamp_ns - self.target_stamp_ns) / _NS_PER_S
 
+    @property
+    def meta(self) -> dict:
+        """The pair protocol's extras: the bag, the topics, stamps and frames, the skew."""
+        return {'bag': str(self._dataset.path), 'source_topic': self.source_topic,
+                'target_topic': self.target_topic, 'source_stamp_ns': self.source_stamp_ns,
+                'target_stamp_ns': self.target_stamp_ns, 'source_frame': self.source_frame,
+                'target_frame': self.target_frame, 'skew_s': self.skew_s}
+
     def load(self) -> tuple[np.ndarray, np.ndarray]:
         """(source (N, 3), target (M, 3)) float32 finite points, each in its sensor frame."""
         return (self._dataset.read_cloud(self.source_topic, self._source_log_ns,

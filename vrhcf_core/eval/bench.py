@@ -14,7 +14,7 @@ full method. See `ablation_rows` for what replaces each component.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 import json
 import logging
 import math
@@ -50,13 +50,20 @@ ABLATION_METRICS = (('RR', True, 1), ('IR', True, 1), ('FMR', True, 1),
 
 @dataclass
 class SimulatedPair:
+    """An in-memory pair of the bench suite (satisfies `vrhcf_core.eval.pair_protocol.PairLike`).
+
+    source (N, 3), target (M, 3) float32; T_target_source (4, 4) float64; meta: the simulated
+    pair's record (seed, scenario, difficulty, overlap, poses), empty for hand-made pairs.
+    """
+
     name: str
     category: str
     source: np.ndarray
     target: np.ndarray
     T_target_source: np.ndarray
+    meta: dict = field(default_factory=dict)
 
-    def load(self):
+    def load(self) -> tuple[np.ndarray, np.ndarray]:
         return self.source, self.target
 
 
@@ -82,7 +89,8 @@ def make_suite(pairs_per_category: int, *, seed: int = SUITE_SEED,
             raise RuntimeError(f'suite pair {k}: no usable {scenario} room in 10 seeds')
         category = f'{scenario.replace("-", "_")}/{difficulty}'
         suite.append(SimulatedPair(f'{category}/{i:03d}', category, pair.source, pair.target,
-                                   np.asarray(pair.T_target_source, dtype=np.float64)))
+                                   np.asarray(pair.T_target_source, dtype=np.float64),
+                                   meta=dict(pair.meta)))
     return suite
 
 

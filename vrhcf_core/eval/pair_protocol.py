@@ -1,8 +1,9 @@
 """The one pair protocol: what evaluation, training and the bench read from any pair.
 
-Simulated pairs (`vrhcf_core.sim.Pair`), dataset pairs (`vrhcf_core.eval.datasets.
-RegistrationPair`), real-scan-derived pairs (`vrhcf_core.eval.scans`) and bag pairs
-(`vrhcf_core.eval.bag_dataset.BagPair`) all satisfy it structurally (no base class):
+Simulated pairs (`vrhcf_core.sim.Pair`), the bench suite's pairs (`vrhcf_core.eval.bench.
+SimulatedPair`), dataset pairs (`vrhcf_core.eval.datasets.RegistrationPair`), real-scan-derived
+pairs (`vrhcf_core.eval.scans`) and bag pairs (`vrhcf_core.eval.bag_dataset.BagPair`) all satisfy
+it structurally (no base class; test/core/test_pair_protocol.py checks every one):
 
     source, target = pair.load()      # (N, 3), (M, 3) float32, each in its own frame
     pair.T_target_source              # (4, 4) float64: maps source points into the target frame
