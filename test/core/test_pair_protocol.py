@@ -5,11 +5,10 @@ import numpy as np
 import pytest
 from synthetic_scans import synthetic_room
 
-from vrhcf_core.eval import bench
 from vrhcf_core.eval.bag_dataset import BagPair, BagPairDataset
 from vrhcf_core.eval.bench import SimulatedPair, make_suite
 from vrhcf_core.eval.datasets import RegistrationPair
-from vrhcf_core.eval.pair_protocol import PairLike
+from vrhcf_core.eval.pair_protocol import InMemoryPair, PairLike
 from vrhcf_core.eval.scans import ScanDataset, ScanPair, make_scan_pair
 from vrhcf_core.sim import Pair
 
@@ -29,6 +28,7 @@ def test_in_memory_and_file_pairs_are_pair_like(tmp_path):
     for pair in (sim, suite, listed):
         assert isinstance(pair, PairLike), type(pair)
         assert isinstance(pair.meta, dict)
+    assert isinstance(suite, InMemoryPair) and suite.load()[0] is source
     assert sim.category == 'kinect-sfm/easy' and suite.meta == {}
     assert listed.meta == {'fragments': (0, 1)}
     assert all(np.array_equal(a, b) for a, b in zip(listed.load(), (source, source)))
@@ -60,7 +60,6 @@ def test_bench_suite_pairs_keep_the_simulated_meta(monkeypatch):
     assert suite[0].category == 'kinect_lidar/hard' and suite[0].name == 'kinect_lidar/hard/000'
     assert suite[0].meta == {'seed': 7, 'scenario': 'kinect-lidar', 'difficulty': 'hard',
                              'overlap': 0.4}
-    assert bench.SimulatedPair is SimulatedPair
 
 
 def test_bag_pairs_are_pair_like(tmp_path):

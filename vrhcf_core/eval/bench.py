@@ -14,7 +14,7 @@ full method. See `ablation_rows` for what replaces each component.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 import json
 import logging
 import math
@@ -26,8 +26,11 @@ from typing import Optional, Sequence
 import numpy as np
 
 from vrhcf_core.config import RegistrationConfig
+from vrhcf_core.eval.baselines import make_method
 from vrhcf_core.eval.evaluation import PairRecord, evaluate_method, summarize_records, write_report
-from vrhcf_core.registrar import Registrar
+from vrhcf_core.eval.pair_protocol import InMemoryPair
+from vrhcf_core.registrar import Registrar, default_preset
+from vrhcf_core.weights import has_shipped_weights
 
 __all__ = ['AblationRow', 'SimulatedPair', 'ablation_markdown', 'ablation_rows',
            'aggregate_ablations', 'bench_methods', 'make_suite', 'run_ablations', 'run_bench',
@@ -48,30 +51,17 @@ ABLATION_METRICS = (('RR', True, 1), ('IR', True, 1), ('FMR', True, 1),
                     ('time_total_s', False, 2))
 
 
-@dataclass
-class SimulatedPair:
-    """An in-memory pair of the bench suite (satisfies `vrhcf_core.eval.pair_protocol.PairLike`).
-
-    source (N, 3), target (M, 3) float32; T_target_source (4, 4) float64; meta: the simulated
-    pair's record (seed, scenario, difficulty, overlap, poses), empty for hand-made pairs.
-    """
-
-    name: str
-    category: str
-    source: np.ndarray
-    target: np.ndarray
-    T_target_source: np.ndarray
-    meta: dict = field(default_factory=dict)
-
-    def load(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.source, self.target
+# The suite's pairs: in memory, meta = the simulated pair's record (seed, scenario, difficulty,
+# overlap, poses).
+SimulatedPair = InMemoryPair
 
 
 def make_suite(pairs_per_category: int, *, seed: int = SUITE_SEED,
-               scenarios=SCENARIOS, difficulties=DIFFICULTIES, progress: bool = True):
+               scenarios=SCENARIOS, difficulties=DIFFICULTIES,
+               progress: bool = True) -> list[InMemoryPair]:
     from tqdm import tqdm
 
-    from vrhcf_core.sim import make_pair
+    from vrhcf_core.sim import make_pair  # imports open3d: only when a suite is simulated
 
     jobs = [(s, d, i) for s in scenarios for d in difficulties for i in range(pairs_per_category)]
     suite = []
@@ -94,15 +84,9 @@ def make_suite(pairs_per_category: int, *, seed: int = SUITE_SEED,
     return suite
 
 
-def _network_preset() -> str:
-    from vrhcf_core.weights import has_shipped_weights
-
-    return 'fast' if has_shipped_weights('fast') else 'handcrafted'
-
-
 def bench_methods(*, quick: bool, include_paper: bool = False) -> list[tuple[str, object]]:
     """(name, config-or-baseline-spec) in table order."""
-    base = _network_preset()
+    base = default_preset()
     cfg = RegistrationConfig.preset(base)
     methods: list[tuple[str, object]] = []
     if base == 'fast':
@@ -111,8 +95,6 @@ def bench_methods(*, quick: bool, include_paper: bool = False) -> list[tuple[str
     if include_paper:
         methods.append(('vrhcf:paper', RegistrationConfig.preset('paper')))
     methods += [('fpfh-ransac', 'fpfh-ransac'), ('fpfh-fgr', 'fpfh-fgr'), ('icp', 'icp')]
-    from vrhcf_core.weights import has_shipped_weights
-
     sphere = cfg.with_stage(voxel_grid={'normalization': 'sphere'})
     if base == 'fast' and has_shipped_weights(SPHERE_ABLATION_WEIGHTS):
         # the paper's ablation: a network trained on sphere-normalized grids (same data, same
@@ -137,8 +119,6 @@ def bench_methods(*, quick: bool, include_paper: bool = False) -> list[tuple[str
 
 
 def _pick_voxel(spec: str, calibration, *, seed: int) -> float:
-    from vrhcf_core.eval.baselines import make_method
-
     best, best_key = FPFH_VOXELS_M[0], None
     for voxel in FPFH_VOXELS_M:
         records = evaluate_method(make_method(spec, voxel_size_m=voxel, seed=seed), calibration,
@@ -154,7 +134,6 @@ def _pick_voxel(spec: str, calibration, *, seed: int) -> float:
 def run_bench(*, pairs_per_category: int, quick: bool, device: str = 'auto', seed: int = 0,
               output: Optional[str] = None, markdown: Optional[str] = None,
               plots: Optional[str] = None, include_paper: bool = False) -> dict:
-    from vrhcf_core.eval.baselines import make_method
     start = time.perf_counter()
     suite = make_suite(pairs_per_category)
     records, voxels = [], {}
@@ -170,14 +149,14 @@ def run_bench(*, pairs_per_category: int, quick: bool, device: str = 'auto', see
             name = f'{name} ({voxel:.2f} m)'
         else:
             method = Registrar(spec, device=device)
-        print(f'bench: {name}', file=sys.stderr)
+        LOGGER.info('bench: %s', name)
         records += evaluate_method(method, suite, method_name=name)
     wall = time.perf_counter() - start
     report = write_report(records, output=output, markdown=markdown, plots=plots,
                           title=f'vrhcf bench ({len(suite)} pairs, wall {wall:.0f} s)',
                           extra={'wall_time_s': wall, 'baseline_voxels_m': voxels,
                                  'pairs_per_category': pairs_per_category, 'quick': quick})
-    print(f'bench wall time {wall:.0f} s', file=sys.stderr)
+    LOGGER.info('bench wall time %.0f s', wall)
     return report
 
 
@@ -215,9 +194,7 @@ def ablation_rows(base: Optional[RegistrationConfig] = None) -> list[AblationRow
     - HCF G^L->SVD: the hierarchy's last layer straight into SVD, as the paper writes it,
       instead of this project's consensus extension (filtering.py).
     """
-    from vrhcf_core.weights import has_shipped_weights
-
-    base = base if base is not None else RegistrationConfig.preset(_network_preset())
+    base = base if base is not None else RegistrationConfig.preset(default_preset())
     network = base.descriptor.kind == 'network'
     rows = [AblationRow('full', 'yes', 'yes', 'yes', 'yes', base)]
     sphere = base.with_stage(voxel_grid={'normalization': 'sphere'})
@@ -320,7 +297,7 @@ def run_ablations(*, pairs_per_category: int, seeds: Sequence[int] = ABLATION_SE
         for row in rows:
             method = Registrar(replace(row.config, seed=seed), device=device)
             name = f'{row.label} [seed {seed}]'
-            print(f'ablations: {name}', file=sys.stderr)
+            LOGGER.info('ablations: %s', name)
             mine = evaluate_method(method, suite, method_name=name, progress=progress)
             per_seed[row.label][seed] = summarize_records(mine)[name]['overall']
             records += mine

@@ -11,15 +11,16 @@ it structurally (no base class; test/core/test_pair_protocol.py checks every one
     pair.meta                         # dict of extras (overlap, seed, poses, file paths, ...)
 
 The clouds come from `load()` rather than from attributes because file- and bag-backed pairs
-read them only when asked; in-memory pairs return their arrays.
+read them only when asked; in-memory pairs return their arrays (`InMemoryPair` is one).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ['PairLike']
+__all__ = ['InMemoryPair', 'PairLike']
 
 
 @runtime_checkable
@@ -39,3 +40,19 @@ class PairLike(Protocol):
     def T_target_source(self) -> np.ndarray: ...
 
     def load(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@dataclass(eq=False)
+class InMemoryPair:
+    """A `PairLike` whose clouds are already arrays: source (N, 3), target (M, 3) float32,
+    T_target_source (4, 4) float64; `load()` returns the arrays themselves."""
+
+    name: str
+    category: str
+    source: np.ndarray
+    target: np.ndarray
+    T_target_source: np.ndarray
+    meta: dict = field(default_factory=dict)
+
+    def load(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.source, self.target
