@@ -87,6 +87,11 @@ def _second_order(hard: torch.Tensor) -> torch.Tensor:
     return (hard @ hard).mul_(hard)
 
 
+def _soft_compatibility(d_squared: torch.Tensor, sigma_d_m: float) -> torch.Tensor:
+    """``max(0, 1 - d^2 / sigma_d^2)`` computed in place in ``d_squared`` (..., n, n)."""
+    return d_squared.div_(-sigma_d_m ** 2).add_(1.0).clamp_(min=0.0)
+
+
 def _leading_eigenvector(M: torch.Tensor, iterations: int) -> torch.Tensor:
     """Power iteration on non-negative symmetric ``M`` (..., n, n) from the all-ones vector."""
     v = torch.ones(M.shape[:-1], dtype=M.dtype, device=M.device)[..., None]  # (..., n, 1)
@@ -182,7 +187,7 @@ def _spectral_weights(
     if source.shape[0] < 2:
         return torch.ones(source.shape[0], device=source.device)
     d, _ = _cross_dist(source, target)
-    soft = d.square_().div_(-sigma_d_m ** 2).add_(1.0).clamp_(min=0.0)
+    soft = _soft_compatibility(d.square_(), sigma_d_m)
     soft.fill_diagonal_(0.0)
     v = _leading_eigenvector(soft, iterations).abs()
     peak = v.max()
@@ -285,7 +290,7 @@ def _seed_hypotheses(
         members = torch.gather(members, 1, order)
         k = k_fine
     local_d, _ = _cross_dist(source[members], target[members])
-    soft = local_d.square_().div_(-sigma_d_m ** 2).add_(1.0).clamp_(min=0.0)
+    soft = _soft_compatibility(local_d.square_(), sigma_d_m)
     soft.diagonal(dim1=1, dim2=2).zero_()
     weights = _leading_eigenvector(soft, power_iterations)
     weights = weights / (weights.sum(dim=1, keepdim=True) + 1e-6)
@@ -312,7 +317,7 @@ def _seeded(
     source, target = source[:max_correspondences], target[:max_correspondences]
     n = source.shape[0]
     d, source_dist = _cross_dist(source, target)
-    soft = d.square().div_(-sigma_d_m ** 2).add_(1.0).clamp_(min=0.0)
+    soft = _soft_compatibility(d.square(), sigma_d_m)  # d itself is used again below
     confidence = _leading_eigenvector(soft, power_iterations)
     del soft
     seeds = _pick_seeds(source_dist, confidence, nms_radius_m, max(1, int(n * seed_ratio)))

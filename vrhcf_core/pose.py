@@ -40,6 +40,15 @@ def _check_cloud(points: np.ndarray, name: str) -> np.ndarray:
     return points
 
 
+def _check_search(max_correspondence_distance: float, max_iterations: int) -> None:
+    """The options RANSAC and ICP share."""
+    if not max_correspondence_distance > 0.0:
+        raise ValueError(
+            f'max_correspondence_distance must be > 0, got {max_correspondence_distance}')
+    if max_iterations < 1:
+        raise ValueError(f'max_iterations must be >= 1, got {max_iterations}')
+
+
 def weighted_svd(
     source: np.ndarray,
     target: np.ndarray,
@@ -159,11 +168,7 @@ def ransac_pose(
     count = source.shape[0]
     if count < 3:
         raise ValueError(f'ransac_pose needs at least 3 correspondences, got {count}')
-    if not max_correspondence_distance > 0.0:
-        raise ValueError(
-            f'max_correspondence_distance must be > 0, got {max_correspondence_distance}')
-    if max_iterations < 1:
-        raise ValueError(f'max_iterations must be >= 1, got {max_iterations}')
+    _check_search(max_correspondence_distance, max_iterations)
     if not 0.0 < confidence <= 1.0:
         raise ValueError(f'confidence must be in (0, 1], got {confidence}')
     reg = o3d.pipelines.registration
@@ -222,11 +227,7 @@ def refine_icp(
     T_init = np.asarray(T_init, dtype=np.float64)
     if T_init.shape != (4, 4) or not np.all(np.isfinite(T_init)):
         raise ValueError(f'T_init must be a finite (4, 4) matrix, got shape {T_init.shape}')
-    if not max_correspondence_distance > 0.0:
-        raise ValueError(
-            f'max_correspondence_distance must be > 0, got {max_correspondence_distance}')
-    if max_iterations < 1:
-        raise ValueError(f'max_iterations must be >= 1, got {max_iterations}')
+    _check_search(max_correspondence_distance, max_iterations)
     reg = o3d.pipelines.registration
     source_o3d = _to_o3d_cloud(source_cloud)
     target_o3d = _to_o3d_cloud(target_cloud)
