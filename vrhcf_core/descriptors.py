@@ -15,12 +15,13 @@ from typing import Optional
 
 import numpy as np
 
+from vrhcf_core.config import DESCRIPTOR_KINDS
 from vrhcf_core.lrf import align_patches, compute_lrf
 from vrhcf_core.patches import extract_patches
 from vrhcf_core.voxelization import normalize_grid, spherical_voxelize
 
-__all__ = ['DescriptorExtractor', 'SphericalGrids', 'describe_fpfh', 'describe_keypoints',
-           'resolve_device']
+__all__ = ['DESCRIPTOR_KINDS', 'DescriptorExtractor', 'SphericalGrids', 'describe_fpfh',
+           'describe_keypoints', 'resolve_device']
 
 # FPFH normals from a third of the feature radius (0.1 m for the paper's r = 0.3 m: 4 voxels of
 # 0.025 m, Open3D's tutorial ratio of normal to feature radius is 2 : 5 voxels).
@@ -127,6 +128,7 @@ class DescriptorExtractor:
 
     @property
     def kind(self) -> str:
+        """The DESCRIPTOR_KINDS entry this extractor computes ('fpfh' is `describe_fpfh`)."""
         return 'handcrafted' if self.model is None else 'network'
 
     def __call__(self, grids: np.ndarray) -> np.ndarray:

@@ -185,7 +185,16 @@ def test_method_names_are_defined_once_in_config_without_torch():
     import subprocess
     import sys
 
-    from vrhcf_core import config, filtering, keypoints, matching, network, pose, voxelization
+    from vrhcf_core import (
+        config,
+        descriptors,
+        filtering,
+        keypoints,
+        matching,
+        network,
+        pose,
+        voxelization,
+    )
 
     assert keypoints.KEYPOINT_METHODS is config.KEYPOINT_METHODS
     assert voxelization.NORMALIZATION_METHODS is config.NORMALIZATION_METHODS
@@ -194,6 +203,7 @@ def test_method_names_are_defined_once_in_config_without_torch():
     assert matching.MATCHING_METHODS is config.MATCHING_METHODS
     assert filtering.FILTER_METHODS is config.FILTER_METHODS
     assert pose.POSE_METHODS is config.POSE_METHODS
+    assert descriptors.DESCRIPTOR_KINDS is config.DESCRIPTOR_KINDS
     # The configs accept exactly those names.
     for method in config.FILTER_METHODS:
         assert config.FilterConfig(method=method).method == method
