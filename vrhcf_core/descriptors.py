@@ -15,13 +15,13 @@ from typing import Optional
 
 import numpy as np
 
-from vrhcf_core.config import DESCRIPTOR_KINDS
+from vrhcf_core.config import DESCRIPTOR_KINDS, PatchConfig, VoxelGridConfig
 from vrhcf_core.lrf import align_patches, compute_lrf
 from vrhcf_core.patches import extract_patches
 from vrhcf_core.voxelization import normalize_grid, spherical_voxelize
 
 __all__ = ['DESCRIPTOR_KINDS', 'DescriptorExtractor', 'SphericalGrids', 'describe_fpfh',
-           'describe_keypoints', 'resolve_device']
+           'describe_keypoints', 'grids_from_config', 'resolve_device']
 
 # FPFH normals from a third of the feature radius (0.1 m for the paper's r = 0.3 m: 4 voxels of
 # 0.025 m, Open3D's tutorial ratio of normal to feature radius is 2 : 5 voxels).
@@ -59,6 +59,17 @@ def describe_keypoints(points: np.ndarray, centers: np.ndarray, *, radius_m: flo
     grids = normalize_grid(grids, method=normalization)
     timings['voxelize'] = time.perf_counter() - start
     return SphericalGrids(grids=grids, lrf=lrf, counts=counts, timings=timings)
+
+
+def grids_from_config(points: np.ndarray, centers: np.ndarray, patches: PatchConfig,
+                      voxel_grid: VoxelGridConfig, *,
+                      rng: Optional[np.random.Generator] = None) -> SphericalGrids:
+    """`describe_keypoints` with the options of the patch and voxel grid stages."""
+    return describe_keypoints(points, centers, radius_m=patches.radius_m,
+                              num_points=patches.num_points, num_radial=voxel_grid.num_radial,
+                              num_latitude=voxel_grid.num_latitude,
+                              num_longitude=voxel_grid.num_longitude, soft=voxel_grid.soft,
+                              normalization=voxel_grid.normalization, rng=rng)
 
 
 def describe_fpfh(points: np.ndarray, centers: np.ndarray, *, radius_m: float) -> np.ndarray:

@@ -10,10 +10,10 @@ import math
 
 import numpy as np
 
-from vrhcf_core.config import KEYPOINT_METHODS
+from vrhcf_core.config import KEYPOINT_METHODS, KeypointConfig
 from vrhcf_core.preprocess import InputError, RngLike, as_generator
 
-__all__ = ['KEYPOINT_METHODS', 'sample_keypoints']
+__all__ = ['KEYPOINT_METHODS', 'keypoint_count', 'keypoints_from_config', 'sample_keypoints']
 
 
 def _kdline_height(num_points: int) -> int:
@@ -82,3 +82,22 @@ def _distinct(indices: np.ndarray, num_points: int, generator: np.random.Generat
     unused = np.setdiff1d(np.arange(num_points, dtype=np.int64), kept, assume_unique=True)
     extra = generator.choice(unused, size=indices.size - kept.size, replace=False)
     return np.concatenate([kept, extra.astype(np.int64)])
+
+
+def keypoint_count(points: np.ndarray, *, num_keypoints: int, spacing_m: float = 0.0,
+                   min_keypoints: int = 3) -> int:
+    """Keypoints to sample from `points` (N, 3): `num_keypoints`, or with `spacing_m` > 0 the
+    number of occupied `spacing_m` voxels clipped to [min_keypoints, num_keypoints]
+    (`KeypointConfig` says why)."""
+    if spacing_m <= 0.0:
+        return num_keypoints
+    occupied = len(np.unique(np.floor(points / spacing_m).astype(np.int64), axis=0))
+    return int(np.clip(occupied, min_keypoints, num_keypoints))
+
+
+def keypoints_from_config(points: np.ndarray, keypoints: KeypointConfig, *,
+                          rng: RngLike = None) -> np.ndarray:
+    """`sample_keypoints` of `keypoint_count` keypoints with the options of `keypoints`."""
+    count = keypoint_count(points, num_keypoints=keypoints.num_keypoints,
+                           spacing_m=keypoints.spacing_m, min_keypoints=keypoints.min_keypoints)
+    return sample_keypoints(points, count, method=keypoints.method, rng=rng)

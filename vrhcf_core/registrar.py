@@ -26,11 +26,11 @@ from vrhcf_core.config import AcceptanceConfig, RegistrationConfig
 from vrhcf_core.descriptors import (
     DescriptorExtractor,
     describe_fpfh,
-    describe_keypoints,
+    grids_from_config,
     resolve_device,
 )
 from vrhcf_core.filtering import filter_from_config
-from vrhcf_core.keypoints import sample_keypoints
+from vrhcf_core.keypoints import keypoints_from_config
 from vrhcf_core.matching import match_from_config
 from vrhcf_core.network import network_for
 from vrhcf_core.network import network_for as build_network  # old name; training/loop.py uses it
@@ -247,8 +247,7 @@ class Registrar:
             return CloudFeatures(side, cloud, empty, np.zeros((0, 1), np.float32), cloud,
                                  timings)
         start = time.perf_counter()
-        kp = cfg.keypoints
-        idx = sample_keypoints(cloud, _keypoint_count(cloud, kp), method=kp.method, rng=rng)
+        idx = keypoints_from_config(cloud, cfg.keypoints, rng=rng)
         keypoints = cloud[idx]  # (K, 3)
         timings['keypoints'] = time.perf_counter() - start
         descriptors = self._describe(cloud, keypoints, rng, timings)  # (K, D)
@@ -374,11 +373,7 @@ class Registrar:
             descriptors = describe_fpfh(points, centers, radius_m=pc.radius_m)
             timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
             return descriptors
-        spherical = describe_keypoints(points, centers, radius_m=pc.radius_m,
-                                       num_points=pc.num_points, num_radial=vg.num_radial,
-                                       num_latitude=vg.num_latitude,
-                                       num_longitude=vg.num_longitude, soft=vg.soft,
-                                       normalization=vg.normalization, rng=rng)
+        spherical = grids_from_config(points, centers, pc, vg, rng=rng)
         for key, value in spherical.timings.items():
             timings[key] = timings.get(key, 0.0) + value
         start = time.perf_counter()
@@ -427,13 +422,6 @@ def _preprocess(points: np.ndarray, cfg, rng) -> np.ndarray:
     return preprocess_cloud(points, voxel_size_m=cfg.voxel_size_m, min_range_m=cfg.min_range_m,
                             max_range_m=cfg.max_range_m, crop_min=cfg.crop_min,
                             crop_max=cfg.crop_max, max_points=cfg.max_points, rng=rng)
-
-
-def _keypoint_count(points: np.ndarray, cfg) -> int:
-    if cfg.spacing_m <= 0.0:
-        return cfg.num_keypoints
-    occupied = len(np.unique(np.floor(points / cfg.spacing_m).astype(np.int64), axis=0))
-    return int(np.clip(occupied, cfg.min_keypoints, cfg.num_keypoints))
 
 
 def _cap(points: np.ndarray, limit: int, rng) -> np.ndarray:

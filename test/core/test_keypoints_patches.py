@@ -6,7 +6,8 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 
-from vrhcf_core.keypoints import sample_keypoints
+from vrhcf_core.config import KeypointConfig
+from vrhcf_core.keypoints import keypoint_count, keypoints_from_config, sample_keypoints
 from vrhcf_core.patches import extract_patches
 from vrhcf_core.preprocess import InputError
 
@@ -60,6 +61,21 @@ def test_keypoint_count_is_capped_by_the_cloud_size(rng):
     points = _surface(rng, 50)
     np.testing.assert_array_equal(sample_keypoints(points, 80), np.arange(50))
     assert sample_keypoints(points[:5], 3).shape == (3,)  # tiny clouds use plain FPS
+
+
+
+def test_keypoint_spacing_counts_occupied_voxels_within_the_bounds(rng):
+    points = _surface(rng, 20000)
+    occupied = len(np.unique(np.floor(points / 0.25).astype(np.int64), axis=0))
+    assert 30 < occupied < 120  # three faces of a 2 x 1.5 x 1 m box at 0.25 m
+    assert keypoint_count(points, num_keypoints=500) == 500  # no spacing: the fixed count
+    assert keypoint_count(points, num_keypoints=500, spacing_m=0.25) == occupied
+    assert keypoint_count(points, num_keypoints=20, spacing_m=0.25, min_keypoints=3) == 20
+    assert keypoint_count(points, num_keypoints=500, spacing_m=5.0, min_keypoints=64) == 64
+    config = KeypointConfig(num_keypoints=500, method='random', spacing_m=0.25)
+    np.testing.assert_array_equal(
+        keypoints_from_config(points, config, rng=np.random.default_rng(4)),
+        sample_keypoints(points, occupied, method='random', rng=np.random.default_rng(4)))
 
 
 def test_fps_on_duplicate_points_still_returns_distinct_indices(rng):

@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from vrhcf_core.config import PatchConfig, VoxelGridConfig
+from vrhcf_core.descriptors import describe_keypoints, grids_from_config
 from vrhcf_core.lrf import align_patches, compute_lrf
 from vrhcf_core.patches import extract_patches
 from vrhcf_core.preprocess import InputError
@@ -349,3 +351,19 @@ def test_msn_brings_a_patch_and_its_downsampled_copy_closer_than_sphere_normaliz
     # 65-68 % of patches (counted from the outside it was 0.021 .. 0.027).
     assert gain.mean() > 0.03
     assert (gain > 0).mean() > 0.6
+
+
+def test_grids_from_config_unpacks_the_patch_and_voxel_grid_configs(rng):
+    points = rng.uniform(-1.0, 1.0, (4000, 3)).astype(np.float32)
+    centers = points[:20]
+    patches = PatchConfig(radius_m=0.4, num_points=64)
+    voxel_grid = VoxelGridConfig(num_longitude=8, num_latitude=4, num_radial=3, soft=False,
+                                 normalization='sphere')
+    grids = grids_from_config(points, centers, patches, voxel_grid,
+                              rng=np.random.default_rng(1))
+    expected = describe_keypoints(points, centers, radius_m=0.4, num_points=64, num_radial=3,
+                                  num_latitude=4, num_longitude=8, soft=False,
+                                  normalization='sphere', rng=np.random.default_rng(1))
+    assert grids.grids.shape == (20, 3, 4, 8)  # (K, R, Lat, Lon)
+    np.testing.assert_array_equal(grids.grids, expected.grids)
+    np.testing.assert_allclose(grids.grids.sum(axis=(1, 2, 3)), 1.0, rtol=1e-5)  # sphere norm.
