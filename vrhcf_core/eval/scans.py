@@ -30,7 +30,6 @@ the same place are kept on one side. Training (`vrhcf train --real DIR`) only ev
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 import math
 import os
 from pathlib import Path
@@ -41,6 +40,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vrhcf_core.eval.datasets import DatasetError, read_point_cloud
+from vrhcf_core.eval.pair_protocol import InMemoryPair
 from vrhcf_core.preprocess import voxel_downsample
 from vrhcf_core.sim.overlap import check_overlap_range, measure_overlap
 from vrhcf_core.sim.sensors import SpinningLidar
@@ -236,21 +236,10 @@ def _slab(points: np.ndarray, direction: np.ndarray, low: float, high: float) ->
     return points[(s >= low) & (s <= high)]
 
 
-@dataclass(eq=False)
-class ScanPair:
-    """A pair built from one real scan: name '<scan>/<variant>/<index>', category
-    'scans/<variant>'; source (N, 3), target (M, 3) float32; T_target_source (4, 4); meta:
-    scan, variant, split, seed, overlap_source/target, overlap and the degradation drawn."""
-
-    name: str
-    category: str
-    source: np.ndarray
-    target: np.ndarray
-    T_target_source: np.ndarray
-    meta: dict = field(default_factory=dict)
-
-    def load(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.source, self.target
+# A pair built from one real scan: name '<scan>/<variant>/<index>', category 'scans/<variant>';
+# source (N, 3), target (M, 3) float32; T_target_source (4, 4); meta: scan, variant, split,
+# seed, overlap_source/target, overlap and the degradation drawn.
+ScanPair = InMemoryPair
 
 
 def make_scan_pair(scan: np.ndarray, *, name: str, variant: str, index: int = 0, seed: int = 0,
