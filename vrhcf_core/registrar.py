@@ -33,7 +33,6 @@ from vrhcf_core.filtering import filter_from_config
 from vrhcf_core.keypoints import keypoints_from_config
 from vrhcf_core.matching import match_from_config
 from vrhcf_core.network import network_for
-from vrhcf_core.network import network_for as build_network  # old name; training/loop.py uses it
 from vrhcf_core.pose import pose_from_config, refine_icp, weighted_svd
 from vrhcf_core.preprocess import InputError, preprocess_cloud, sanitize_points
 from vrhcf_core.scoring import (
@@ -48,8 +47,7 @@ from vrhcf_core.scoring import (
 )
 from vrhcf_core.transforms import apply_transform, make_transform
 
-__all__ = ['CloudFeatures', 'InputError', 'Registrar', 'RegistrationResult', 'build_network',
-           'default_preset']
+__all__ = ['CloudFeatures', 'InputError', 'Registrar', 'RegistrationResult', 'default_preset']
 
 LOGGER = logging.getLogger(__name__)
 MIN_POINTS = 16  # below this after preprocessing no patch statistics make sense

@@ -28,7 +28,8 @@ from typing import Any, Iterator, Optional, Sequence
 import numpy as np
 
 from msg_adapters.pointcloud2 import pointcloud2_to_xyz
-from msg_adapters.transforms import transform_to_matrix
+from msg_adapters.transforms import NS_PER_S, transform_to_matrix
+from vrhcf_core.errors import VrhcfError
 
 __all__ = ['BagError', 'BagPair', 'BagPairDataset', 'GroundTruth', 'custom_data',
            'header_from_cdr', 'open_bag', 'pair_by_stamp', 'read_cloud', 'CUSTOM_SOURCE_TOPIC',
@@ -41,10 +42,9 @@ CUSTOM_SOURCE_TOPIC = 'vrhcf.source_topic'
 CUSTOM_TARGET_TOPIC = 'vrhcf.target_topic'
 CUSTOM_GT_TOPIC = 'vrhcf.gt_topic'
 CUSTOM_SCENARIO = 'vrhcf.scenario'
-_NS_PER_S = 1_000_000_000
 
 
-class BagError(ValueError):
+class BagError(VrhcfError):
     """A bag cannot be read as asked (missing file or topic, wrong type, no ground truth)."""
 
 
@@ -95,7 +95,7 @@ def header_from_cdr(raw: bytes | memoryview) -> tuple[int, str]:
     if 16 + length > len(data):
         raise BagError('message header: frame_id runs past the end of the data')
     frame_id = bytes(data[16:16 + max(length - 1, 0)]).decode('utf-8', errors='replace')
-    return sec * _NS_PER_S + nanosec, frame_id
+    return sec * NS_PER_S + nanosec, frame_id
 
 
 def pair_by_stamp(source_ns: Sequence[int], target_ns: Sequence[int],
@@ -183,7 +183,7 @@ class GroundTruth:
             for transform in transforms:
                 stamp = transform.header.stamp
                 truth.add(transform.header.frame_id, transform.child_frame_id,
-                          int(stamp.sec) * _NS_PER_S + int(stamp.nanosec),
+                          int(stamp.sec) * NS_PER_S + int(stamp.nanosec),
                           transform_to_matrix(transform))
         if not len(truth):
             raise BagError(f'ground-truth topic {topic!r} holds no transform')
@@ -257,7 +257,7 @@ class BagPair:
     @property
     def skew_s(self) -> float:
         """Stamp difference between the two clouds (s)."""
-        return abs(self.source_stamp_ns - self.target_stamp_ns) / _NS_PER_S
+        return abs(self.source_stamp_ns - self.target_stamp_ns) / NS_PER_S
 
     @property
     def meta(self) -> dict:
@@ -309,14 +309,14 @@ class BagPairDataset:
             target = self._scan(reader, self.target_topic)
             self.ground_truth = GroundTruth.from_bag(reader, self.gt_topic)
         index = pair_by_stamp([c.stamp_ns for c in source], [c.stamp_ns for c in target],
-                              int(round(sync_slop_s * _NS_PER_S)))
+                              int(round(sync_slop_s * NS_PER_S)))
         first_ns = min((c.stamp_ns for c in source), default=0)
         self.pairs: list[BagPair] = []
         for i, j in index:
             s, t = source[i], target[j]
             T = self.ground_truth.lookup(t.frame_id, s.frame_id, s.stamp_ns)
             self.pairs.append(BagPair(
-                name=f'{self.path.name}@{(s.stamp_ns - first_ns) / _NS_PER_S:.3f}s',
+                name=f'{self.path.name}@{(s.stamp_ns - first_ns) / NS_PER_S:.3f}s',
                 category=self.category, source_topic=self.source_topic,
                 target_topic=self.target_topic, source_stamp_ns=s.stamp_ns,
                 target_stamp_ns=t.stamp_ns, source_frame=s.frame_id, target_frame=t.frame_id,

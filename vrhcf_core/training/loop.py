@@ -186,7 +186,7 @@ def train(opts: TrainOptions, *, data: Optional[tuple[MinedPatches, MinedPatches
     """Train the preset's 3DCCN; writes the best weights to opts.output, a CSV log and a plot."""
     import torch
 
-    from vrhcf_core.registrar import build_network
+    from vrhcf_core.network import network_for
     from vrhcf_core.weights import load_weights, save_weights
 
     config = RegistrationConfig.preset(opts.preset)
@@ -208,7 +208,7 @@ def train(opts: TrainOptions, *, data: Optional[tuple[MinedPatches, MinedPatches
     # groups of real-scan pairs follow the simulated ones (mine_scans' group_offset)
     first_real_group = (opts.train_pairs if description['real_scans']
                         else int(train_set.group.max()) + 1)
-    model = build_network(config).to(device)
+    model = network_for(config).to(device)
     first_epoch, best = 0, -1.0
     if opts.resume:
         meta = load_weights(model, opts.resume)
