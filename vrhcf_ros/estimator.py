@@ -48,6 +48,24 @@ class RegistrarLike(Protocol):
     def set_acceptance(self, acceptance: AcceptanceConfig) -> None: ...
 
 
+class FeatureRegistrar(RegistrarLike, Protocol):
+    """A registrar split into a per-cloud and a pair half (vrhcf_core.Registrar):
+    ``register_features(describe(s, side='source'), describe(t, side='target'))`` equals
+    ``register(s, t)``, and `describe` depends only on the cloud, the side, config and seed, so
+    the node describes each cloud once (vrhcf_ros.features). `describe` must be safe to call
+    from two threads at once (one per side)."""
+
+    def describe(self, points: np.ndarray, *, side: str) -> Any: ...
+
+    def register_features(self, source: Any, target: Any) -> RegistrationOutcome: ...
+
+
+def describes(registrar: Any) -> bool:
+    """True when ``registrar`` has the per-cloud / pair split (`FeatureRegistrar`)."""
+    return all(callable(getattr(registrar, name, None))
+               for name in ('describe', 'register_features'))
+
+
 RegistrarFactory = Callable[..., RegistrarLike]
 
 
@@ -163,10 +181,17 @@ class Estimator:
         prior = self.prior
         return prior if prior is not None and prior.matches(target_frame, source_frame) else None
 
-    def register(self, source: Cloud, target: Cloud, values: Mapping[str, Any]) -> Outcome:
-        """The outcome for one pair; raises the registrar's InputError for unusable clouds."""
+    def register(self, source: Cloud, target: Cloud, values: Mapping[str, Any], *,
+                 features: Optional[tuple[Any, Any]] = None) -> Outcome:
+        """The outcome for one pair; raises the registrar's InputError for unusable clouds.
+
+        With ``features`` (the clouds' `describe` results) only the pair half runs here.
+        """
         started = time.monotonic()
-        result = self.registrar.register(source.xyz, target.xyz)
+        if features is not None:
+            result = self.registrar.register_features(*features)
+        else:
+            result = self.registrar.register(source.xyz, target.xyz)
         prior = self.current_prior(target.frame_id, source.frame_id, values)
         refined = ''
         if not result.converged and prior is not None and values['prior.refine_icp']:
@@ -185,7 +210,8 @@ class Estimator:
         ratio = inliers / count if count else 0.0
         summary = (f'confidence={float(result.confidence):.3f}, fitness='
                    f'{float(result.fitness):.3f}, inliers={inliers}/{count} (ratio {ratio:.3f}), '
-                   f'registration {duration_s:.2f} s{refined}')
+                   f'{"pair half" if features is not None else "registration"} '
+                   f'{duration_s:.2f} s{refined}')
         T = np.asarray(result.transformation, dtype=np.float64)  # (4, 4) T_target_source
         if reason:
             return Outcome(result, False, reason, text, summary, duration_s, T, T)

@@ -12,6 +12,12 @@ matters more than the very best match:
 - a stamp that goes backwards on either stream (a bag loop, a sim-time reset) clears both buffers,
   so no pair ever spans the jump.
 
+With ``reuse=True`` a paired message stays available (message_filters' LatestTime policy works
+alike): each new message still pairs with the closest message of the other stream within the
+slop, used before or not, so the slower sensor's cloud (a 10 Hz LiDAR) pairs with every cloud of
+the faster one (a 30 Hz camera) that it is the closest partner of. No pair repeats: every pair
+holds the message that just arrived. Older messages are dropped by the same rules.
+
 Pure Python and thread-unsafe by design: the node calls it from one callback group.
 """
 from __future__ import annotations
@@ -24,6 +30,7 @@ T = TypeVar('T')
 
 SOURCE = 'source'
 TARGET = 'target'
+_Entry = tuple[float, Any, bool]  # (stamp in s, message, used in a pair already)
 
 
 @dataclass(frozen=True)
@@ -43,10 +50,12 @@ class Pair(Generic[T]):
 
 @dataclass
 class PairerStats:
-    """Counters; every message added ends up in exactly one of paired / pruned / in a buffer."""
+    """Counters; every message added ends up in exactly one of paired / pruned / duplicates /
+    waiting in a buffer (a message is counted paired once, however many pairs it is in)."""
 
     added: int = 0
     paired: int = 0
+    pairs: int = 0
     pruned: int = 0
     duplicates: int = 0
     time_jumps: int = 0
@@ -55,14 +64,16 @@ class PairerStats:
 class ApproximateTimePairer(Generic[T]):
     """Pair source and target messages whose stamps differ by at most ``sync_slop_s``."""
 
-    def __init__(self, *, sync_slop_s: float, queue_size: int = 10) -> None:
+    def __init__(self, *, sync_slop_s: float, queue_size: int = 10, reuse: bool = False) -> None:
         if not sync_slop_s > 0.0:
             raise ValueError(f'sync_slop_s must be > 0, got {sync_slop_s}')
         if queue_size < 1:
             raise ValueError(f'queue_size must be >= 1, got {queue_size}')
         self._slop_s = float(sync_slop_s)
         self._queue_size = int(queue_size)
-        self._buffers: dict[str, deque[tuple[float, T]]] = {SOURCE: deque(), TARGET: deque()}
+        self.reuse = bool(reuse)
+        # used entries exist only with reuse
+        self._buffers: dict[str, deque[_Entry]] = {SOURCE: deque(), TARGET: deque()}
         self._latest_s: dict[str, Optional[float]] = {SOURCE: None, TARGET: None}
         self.stats = PairerStats()
 
@@ -77,14 +88,18 @@ class ApproximateTimePairer(Generic[T]):
         self._slop_s = float(value)
 
     def buffered(self, side: str) -> int:
-        """Number of messages waiting on ``side`` ('source' or 'target')."""
+        """Number of messages buffered on ``side`` ('source' or 'target'), used or not."""
         return len(self._buffers[side])
 
+    def waiting(self, side: str) -> int:
+        """Number of messages on ``side`` not paired yet."""
+        return sum(1 for entry in self._buffers[side] if not entry[2])
+
     def clear(self) -> None:
-        """Forget every buffered message and the stamp history (counted as pruned)."""
+        """Forget every buffered message and the stamp history (unpaired ones count as
+        pruned)."""
         for side in (SOURCE, TARGET):
-            self.stats.pruned += len(self._buffers[side])
-            self._buffers[side].clear()
+            self._drop(side, len(self._buffers[side]))
             self._latest_s[side] = None
 
     def add_source(self, stamp_s: float, message: T) -> Optional[Pair[T]]:
@@ -113,32 +128,44 @@ class ApproximateTimePairer(Generic[T]):
 
         match = self._closest(other, stamp_s)
         if match is None:
-            self._buffers[side].append((stamp_s, message))
+            self._buffers[side].append((stamp_s, message, False))
             if len(self._buffers[side]) > self._queue_size:
-                self._buffers[side].popleft()
-                self.stats.pruned += 1
+                self._drop(side, 1)
             return None
 
-        index, (other_stamp_s, other_message) = match
-        # Drop the matched message and everything older on the other side; on this side
-        # everything buffered is older than the new message, so it is superseded too.
-        for _ in range(index + 1):
+        index, (other_stamp_s, other_message, other_used) = match
+        # Everything older than the match on the other side, and everything buffered on this
+        # side (older than the new message), is superseded: it could only pair into a pair
+        # older than this one.
+        self._drop(other, index)
+        self._drop(side, len(self._buffers[side]))
+        if self.reuse:
+            self._buffers[other][0] = (other_stamp_s, other_message, True)
+            self._buffers[side].append((stamp_s, message, True))
+        else:
             self._buffers[other].popleft()
-        self.stats.pruned += index + len(self._buffers[side])
-        self._buffers[side].clear()
-        self.stats.paired += 2
+        self.stats.paired += 1 + (not other_used)
+        self.stats.pairs += 1
         if side == SOURCE:
             return Pair(message, other_message, stamp_s, other_stamp_s)
         return Pair(other_message, message, other_stamp_s, stamp_s)
 
+    def _drop(self, side: str, count: int) -> None:
+        """Remove the ``count`` oldest entries of ``side``; unpaired ones count as pruned."""
+        buffer = self._buffers[side]
+        for _ in range(count):
+            if not buffer.popleft()[2]:
+                self.stats.pruned += 1
+
     def _prune_older(self, side: str, limit_s: float) -> None:
         buffer = self._buffers[side]
-        while buffer and buffer[0][0] < limit_s:
-            buffer.popleft()
-            self.stats.pruned += 1
+        stale = 0
+        while stale < len(buffer) and buffer[stale][0] < limit_s:
+            stale += 1
+        self._drop(side, stale)
 
-    def _closest(self, side: str, stamp_s: float) -> Optional[tuple[int, tuple[float, Any]]]:
-        best: Optional[tuple[int, tuple[float, Any]]] = None
+    def _closest(self, side: str, stamp_s: float) -> Optional[tuple[int, _Entry]]:
+        best: Optional[tuple[int, _Entry]] = None
         best_dt = float('inf')
         for index, entry in enumerate(self._buffers[side]):
             dt = abs(entry[0] - stamp_s)

@@ -98,6 +98,26 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('pair_queue_size', 10,
               'Clouds buffered per stream while waiting for a partner.', read_only=True,
               min_value=1, max_value=1000),
+    ParamSpec('pair_reuse', False,
+              'Let a paired cloud pair again with later clouds of the other stream (each new '
+              'cloud pairs with its closest partner within sync_slop, used before or not): the '
+              "slower sensor's cloud is registered with every cloud of the faster one it is "
+              'closest to, and described once (the feature cache). false: each cloud is in at '
+              'most one pair.', read_only=True),
+    ParamSpec('feature_cache.max_clouds', 3,
+              'Described clouds kept per input (keyed by topic, stamp and frame), so a cloud '
+              'met again costs only the pair half of a registration.', read_only=True,
+              min_value=1, max_value=100),
+    ParamSpec('feature_cache.max_mb', 128.0,
+              'Memory the described clouds may hold in all (least recently used out first).',
+              read_only=True, min_value=1.0, max_value=100_000.0),
+    ParamSpec('pipeline', True,
+              "Describe the newest pair's clouds while the previous pair is matched and "
+              'published (two worker threads); false: one thread does both, one pair at a time '
+              '(lower peak memory, longer cycle).', read_only=True),
+    ParamSpec('feature_threads', 2,
+              "Threads describing a pair's two clouds: 2 = both at once (source and target), "
+              '1 = one after the other.', read_only=True, min_value=1, max_value=2),
     # The acceptance: these configure the library's AcceptanceConfig (Registrar.set_acceptance),
     # the one gate (vrhcf_core.scoring.judge); the node does not judge quality again.
     ParamSpec('min_inliers', _ACCEPTANCE.min_inliers,

@@ -17,15 +17,16 @@ min_* parameters, is the one gate; the node adds only the prior):
 Services (std_srvs/Trigger): ``~/register``, ``~/save_calibration``, ``~/reset_calibration``.
 Parameters (vrhcf_ros.params) are validated in the on-set and applied in the post-set callback.
 Threading: cloud callbacks in one mutually exclusive group (the pairer is not thread safe),
-services and the diagnostics timer in a MultiThreadedExecutor, registration in the worker
-thread; every publish goes through vrhcf_ros.outputs, which refuses once shutdown has begun.
+services and the diagnostics timer in a MultiThreadedExecutor, registration in a pipeline of two
+latest-wins worker threads (vrhcf_ros.worker.Pipeline): the newest pair's clouds are described
+(both at once, each once per message: vrhcf_ros.features) while the previous pair is matched,
+filtered and published; every publish goes through vrhcf_ros.outputs, which refuses once
+shutdown has begun.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 import threading
 import time
-import traceback
 from typing import Any, Optional
 
 from rcl_interfaces.msg import SetParametersResult
@@ -38,7 +39,6 @@ from std_srvs.srv import Trigger
 
 from msg_adapters import NS_PER_S
 from vrhcf_core.calibration import ExtrinsicCalibrator
-from vrhcf_core.preprocess import InputError
 from vrhcf_ros import params as node_params
 from vrhcf_ros import spin
 from vrhcf_ros.estimator import (
@@ -46,7 +46,9 @@ from vrhcf_ros.estimator import (
     Estimator,
     RegistrarFactory,
     RegistrarLike,
+    describes,
 )
+from vrhcf_ros.features import FeatureCache, PairDescriber
 from vrhcf_ros.inputs import (
     Cloud,
     InputLimits,
@@ -56,7 +58,9 @@ from vrhcf_ros.inputs import (
     incompatible_qos_text,
     validate_cloud,
 )
+from vrhcf_ros.jobs import Job, PairJobs
 from vrhcf_ros.lifecycle import CalibrationLifecycle
+from vrhcf_ros.memory import limit_arenas
 from vrhcf_ros.outputs import Outputs, TfBroadcaster, TFMessage
 from vrhcf_ros.pairing import ApproximateTimePairer, Pair
 from vrhcf_ros.publication import Publication
@@ -72,7 +76,7 @@ from vrhcf_ros.status import (
 )
 from vrhcf_ros.tf_tree import Tf2Tree, TfOutput, TfSink, TfTree
 from vrhcf_ros.throttle import Throttle
-from vrhcf_ros.worker import LatestWinsWorker, Replies, Reply
+from vrhcf_ros.worker import Pipeline, Replies
 
 try:  # a real ROS install has tf2_ros; the PyPI wheels do not
     from tf2_ros import Buffer, TransformListener
@@ -82,17 +86,12 @@ except ImportError:  # pragma: no cover - depends on the installation
 __all__ = ['NODE_NAME', 'RegisterNode', 'StartupError', 'main']
 
 NODE_NAME = 'vrhcf_register'
+MALLOC_ARENAS = 2  # vrhcf_ros.memory
 SOURCE, TARGET = 'source', 'target'
 
 
 class StartupError(RuntimeError):
     """The node cannot start with this configuration; the message says why."""
-
-
-@dataclass
-class _Job:
-    pair: Optional[Pair]  # None: warm the registrar up
-    reply: Optional[Reply] = None
 
 
 def _default_registrar_factory(config: Any, *, device: str,
@@ -129,7 +128,7 @@ class RegisterNode(Node):
             ExtrinsicCalibrator(**node_params.calibrator_kwargs(self._values)))
         self._pairer: ApproximateTimePairer[Cloud] = ApproximateTimePairer(
             sync_slop_s=self._values['sync_slop'],
-            queue_size=self._values['pair_queue_size'])
+            queue_size=self._values['pair_queue_size'], reuse=self._values['pair_reuse'])
 
         if self._values['torch_threads'] > 0:
             import torch  # heavy and optional until asked for
@@ -149,14 +148,30 @@ class RegisterNode(Node):
 
         self._create_interfaces(tf_tree, tf_sink)
         self._lifecycle.restore(self._values, self.get_clock().now().to_msg())
-        self._worker: LatestWinsWorker[_Job] = LatestWinsWorker(
-            self._process_job, name='vrhcf-registration', on_error=self._on_worker_error,
-            on_drop=self._on_job_dropped)
+        self._describer: Optional[PairDescriber] = None
+        if describes(self._registrar):  # else whole registrations, in one stage
+            cache = FeatureCache(
+                max_clouds_per_side=self._values['feature_cache.max_clouds'],
+                max_bytes=int(self._values['feature_cache.max_mb'] * 2**20))
+            self._describer = PairDescriber(
+                self._registrar, cache, {side: self._streams[side].topic for side in
+                                         (SOURCE, TARGET)},
+                parallel=self._values['feature_threads'] > 1)
+        self._jobs = PairJobs(
+            self._registrar, self._estimator, self._describer, self._lifecycle,
+            self._publication, self.outputs, self._throttle, self.get_logger(), self._stats,
+            self._stats_lock, values=lambda: self._values,
+            now_ns=lambda: self.get_clock().now().nanoseconds)
+        two_stages = self._describer is not None and self._values['pipeline']
+        self._worker: Pipeline[Job] = Pipeline(
+            self._jobs.process if two_stages or not self._describer else self._jobs.run,
+            prepare=self._jobs.prepare if two_stages else None, name='vrhcf-registration',
+            on_error=self._jobs.failed, on_drop=self._jobs.dropped)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         if self._values['warmup'] and hasattr(self._registrar, 'warmup'):
             # In the worker, so the node answers at once; a pair arriving meanwhile waits.
-            self._worker.submit(_Job(None))
+            self._worker.submit(Job(None))
         self._log_configuration(load_s)
 
     # ------------------------------------------------------------------ setup
@@ -279,78 +294,7 @@ class RegisterNode(Node):
         self._latest_pair = pair
         self._hardware_id = f'{pair.source.frame_id}+{pair.target.frame_id}'  # the sensor pair
         if self._values['mode'] in ('continuous', 'calibrate'):
-            self._worker.submit(_Job(pair))
-
-    # ------------------------------------------------------------------ worker
-
-    def _on_job_dropped(self, job: _Job) -> None:
-        if job.pair is None:  # a superseded warm-up is no dropped pair
-            return
-        with self._stats_lock:
-            self._stats.dropped_stale += 1
-        if job.reply is not None:
-            job.reply.set(False, 'superseded by a newer registration request')
-
-    def _on_worker_error(self, error: Exception) -> None:
-        with self._stats_lock:
-            self._stats.errors += 1
-            self._stats.last_error = f'{type(error).__name__}: {error}'
-        self._throttle.warn('registration_error', 'registration failed: '
-                            + ''.join(traceback.format_exception(error)).rstrip(), error=True)
-
-    def _process_job(self, job: _Job) -> None:
-        if job.pair is None:
-            started = time.monotonic()
-            self._registrar.warmup()
-            self.get_logger().info(f'registrar warmed up in {time.monotonic() - started:.2f} s')
-            return
-        try:
-            success, message = self._register(job.pair)
-            if job.reply is not None:
-                job.reply.set(success, message)
-        except Exception as error:
-            if job.reply is not None:
-                job.reply.set(False, f'registration failed: {type(error).__name__}: {error}')
-            raise
-        finally:
-            if job.reply is not None:
-                job.reply.set(False, 'registration did not finish')
-
-    def _register(self, pair: Pair) -> tuple[bool, str]:
-        """Register one pair and publish what passes the gate; returns (success, summary)."""
-        if self.outputs.closed:
-            return False, 'node is shutting down'
-        source, target = pair.source, pair.target
-        self._lifecycle.ensure_prior(target.frame_id, source.frame_id, self._values)
-        try:
-            outcome = self._estimator.register(source, target, self._values)
-        except InputError as error:
-            with self._stats_lock:
-                self._stats.rejected['pair.registration_input'] += 1
-            self._throttle.warn('registration_input', f'pair rejected by the registrar: {error}')
-            return False, f'input rejected by the registrar: {error}'
-        if self.outputs.closed:
-            return False, 'node is shutting down'
-        if not outcome.accepted:
-            with self._stats_lock:
-                self._stats.record(outcome)
-            self._throttle.warn(f'quality.{outcome.reason}', f'result rejected by the quality '
-                                f'gate ({outcome.text}); keeping the last good transform')
-            return False, f'rejected by the quality gate: {outcome.text} ({outcome.summary})'
-        # Counted once sent, so a registered count never runs ahead of the outputs.
-        if not self._publication.accepted(outcome, source, target, self._values):
-            return False, 'node is shutting down'
-        latency_s = (self.get_clock().now().nanoseconds - source.stamp_ns) / NS_PER_S
-        with self._stats_lock:
-            self._stats.record(outcome)
-            self._stats.record_published(latency_s, time.monotonic())
-        estimate, text = outcome.estimate, ''
-        if estimate is not None:
-            text = (f'; calibration {estimate.num_inliers}/{estimate.num_samples} samples, '
-                    f'spread {estimate.rotation_spread_deg:.2f} deg / '
-                    f'{estimate.translation_spread_m:.3f} m, converged={estimate.converged}')
-        return True, (f'published {target.frame_id} <- {source.frame_id}: {outcome.summary}, '
-                      f'latency {latency_s:.2f} s{text}')
+            self._worker.submit(Job(pair))
 
     # ------------------------------------------------------------------ services
 
@@ -365,7 +309,7 @@ class RegisterNode(Node):
                 return response
             reply = self._replies.open()
             try:
-                if not self._worker.submit(_Job(pair, reply)):
+                if not self._worker.submit(Job(pair, reply)):
                     reply.set(False, 'node is shutting down')
                 response.success, response.message = self._replies.wait(
                     reply, self._values['register_timeout_s'])
@@ -410,7 +354,15 @@ class RegisterNode(Node):
                 time_jumps=self._pairer.stats.time_jumps, busy=self._worker.busy,
                 calibration=self._calibration.estimate, uptime_s=now_s - self._started_s,
                 max_time_without_accept_s=self._values['max_time_without_accept_s'],
-                prior=self._prior_text())
+                prior=self._prior_text(), **self._feature_fields())
+
+    def _feature_fields(self) -> dict[str, Any]:
+        if self._describer is None:
+            return {}
+        cache = self._describer.cache.stats
+        return {'feature_cache_hits': cache.hits, 'feature_cache_misses': cache.misses,
+                'feature_cache_entries': cache.entries, 'feature_cache_mb': cache.nbytes / 2**20,
+                'last_describe_s': self._describer.last_describe_s}
 
     def _prior_text(self) -> str:
         pair = self._latest_pair
@@ -458,8 +410,14 @@ class RegisterNode(Node):
     # ------------------------------------------------------------------ lifecycle
 
     @property
-    def worker(self) -> LatestWinsWorker:
+    def worker(self) -> Pipeline:
+        """The registration pipeline (busy from a pair's description to its publication)."""
         return self._worker
+
+    @property
+    def describer(self) -> Optional[PairDescriber]:
+        """The feature cache's front (None for a registrar without describe)."""
+        return self._describer
 
     @property
     def registration_config(self) -> Any:
@@ -490,6 +448,9 @@ class RegisterNode(Node):
 def main(args: Optional[list[str]] = None, *,
          registrar_factory: Optional[RegistrarFactory] = None) -> int:
     """Run the node until SIGINT/SIGTERM; returns the process exit status."""
+    # Before any thread allocates: one arena per worker thread kept each one's high-water mark
+    # (RSS +500 MB in 40 s with the two pipeline stages running at once; flat with 2).
+    limit_arenas(MALLOC_ARENAS)
     return spin.run(lambda: RegisterNode(registrar_factory=registrar_factory), name=NODE_NAME,
                     args=args, startup_errors=(StartupError,))
 

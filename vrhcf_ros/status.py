@@ -88,12 +88,21 @@ class RegistrationStats:
     max_time_without_accept_s: float = 0.0  # 0 = no "no transform accepted for N s" warning
     prior: str = 'none'  # where the prior comes from
     calibration: Optional[CalibrationEstimate] = None
+    # the per-message feature cache (vrhcf_ros.features); hits + misses = clouds pairs needed
+    feature_cache_hits: int = 0
+    feature_cache_misses: int = 0
+    feature_cache_entries: int = 0
+    feature_cache_mb: float = 0.0
+    last_describe_s: float = math.nan  # the last cloud described
+    last_pair_s: float = math.nan  # the pair half of the last registration
 
-    def record(self, outcome: Any) -> None:
-        """Count one registration (an estimator Outcome)."""
+    def record(self, outcome: Any, *, describe_s: float = 0.0) -> None:
+        """Count one registration (an estimator Outcome); ``describe_s``: the time its clouds'
+        features took before it (0 when they came from the cache or were not split off)."""
         result = outcome.result
         self.registered += 1
-        self.last_registration_s = outcome.duration_s
+        self.last_registration_s = describe_s + outcome.duration_s
+        self.last_pair_s = outcome.duration_s
         self.last_fitness = float(result.fitness)
         self.last_confidence = float(getattr(result, 'confidence', math.nan))
         self.last_inliers = int(result.num_inliers)
@@ -140,6 +149,11 @@ def registration_status(name: str, snapshot: RegistrationStats, *,
         'last_inliers': s.last_inliers,
         'last_correspondences': s.last_correspondences,
         'last_inlier_ratio': s.last_inlier_ratio, 'busy': s.busy,
+        'feature_cache_hits': s.feature_cache_hits,
+        'feature_cache_misses': s.feature_cache_misses,
+        'feature_cache_entries': s.feature_cache_entries,
+        'feature_cache_mb': s.feature_cache_mb, 'last_describe_s': s.last_describe_s,
+        'last_pair_s': s.last_pair_s,
     }
     for prefix, counts in (('rejected', s.rejected), ('quality_rejected', s.quality_rejects),
                            ('incompatible_qos', s.incompatible_qos)):

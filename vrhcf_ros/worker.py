@@ -1,10 +1,12 @@
-"""A single-slot, latest-wins worker thread.
+"""A single-slot, latest-wins worker thread, and a pipeline of two of them.
 
 Registration takes far longer than the gap between sensor frames, so queueing pairs would only
 add latency: the worker holds at most one pending item, and a newer item replaces it (the
 replaced one is counted as a stale drop). The handler runs in the worker thread; exceptions it
-raises are handed to ``on_error`` and never stop the thread. `Replies` lets a service thread wait
-for the answer of the item it submitted, without ever blocking shutdown.
+raises are handed to ``on_error`` and never stop the thread. `Pipeline` chains two such stages
+(describe the clouds, then register the pair), so the next pair's clouds are described while
+the current pair is matched. `Replies` lets a service thread wait for the answer of the item it
+submitted, without ever blocking shutdown.
 """
 from __future__ import annotations
 
@@ -149,6 +151,77 @@ class LatestWinsWorker(Generic[T]):
             self._on_error(error)
         except Exception:  # the error reporter itself must not kill the thread
             _LOG.exception('worker error callback failed')
+
+
+class Pipeline(Generic[T]):
+    """Two latest-wins stages: ``prepare(item)`` in one thread, then ``finish`` in another.
+
+    ``prepare`` returns the item for the second stage, or None when there is nothing left to do
+    (it answered or counted the item itself). Each stage holds at most one pending item; an item
+    replaced in either slot goes to ``on_drop``. Without ``prepare`` there is one stage. The
+    interface is LatestWinsWorker's, with ``busy`` true from the moment the first stage takes an
+    item until the second has finished it.
+    """
+
+    def __init__(self, finish: Callable[[T], None], *,
+                 prepare: Optional[Callable[[T], Optional[T]]] = None,
+                 name: str = 'vrhcf-worker',
+                 on_error: Optional[Callable[[Exception], None]] = None,
+                 on_drop: Optional[Callable[[T], None]] = None) -> None:
+        self._prepare = prepare
+        self.last = LatestWinsWorker(finish, name=name, on_error=on_error, on_drop=on_drop)
+        self.first = self.last if prepare is None else LatestWinsWorker(
+            self._run_first, name=f'{name}-features', on_error=on_error, on_drop=on_drop)
+
+    @property
+    def stages(self) -> tuple[LatestWinsWorker, ...]:
+        return (self.first,) if self.first is self.last else (self.first, self.last)
+
+    @property
+    def busy(self) -> bool:
+        # The first stage hands over before it stops being busy, so no item is ever in neither.
+        return self.first.busy or self.last.busy or (self.first is not self.last
+                                                     and self.last.has_pending)
+
+    @property
+    def has_pending(self) -> bool:
+        return any(stage.has_pending for stage in self.stages)
+
+    @property
+    def alive(self) -> bool:
+        return any(stage.alive for stage in self.stages)
+
+    @property
+    def stopping(self) -> bool:
+        return self.first.stopping
+
+    def submit(self, item: T) -> bool:
+        """Queue ``item`` for the first stage, replacing any pending one there."""
+        return self.first.submit(item)
+
+    def wait_idle(self, timeout_s: Optional[float] = None) -> bool:
+        """Block until no stage has anything pending or running; False on timeout."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            for stage in self.stages:
+                remaining = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+                if not stage.wait_idle(remaining):
+                    return False
+            if not self.busy and not self.has_pending:
+                return True
+
+    def stop(self, *, timeout_s: float = 1.0) -> bool:
+        """Stop both stages (see LatestWinsWorker.stop); True when both threads have ended."""
+        deadline = time.monotonic() + timeout_s
+        for stage in self.stages:
+            stage.stop(timeout_s=0.0)
+        return all(stage.stop(timeout_s=max(deadline - time.monotonic(), 0.0))
+                   for stage in self.stages)
+
+    def _run_first(self, item: T) -> None:
+        prepared = self._prepare(item)
+        if prepared is not None:
+            self.last.submit(prepared)
 
 
 class Reply:

@@ -149,3 +149,67 @@ def test_randomized_invariants():
     assert stats.added == stats.paired + stats.pruned + stats.duplicates + buffered
     assert stats.time_jumps > 0
     assert len(pairs) > 300
+
+
+# ------------------------------------------------------------------ reuse (pair_reuse)
+
+
+def make_reuse(slop=0.05, queue_size=10):
+    return ApproximateTimePairer(sync_slop_s=slop, queue_size=queue_size, reuse=True)
+
+
+def test_reuse_pairs_one_target_with_every_source_it_is_closest_to():
+    pairer = make_reuse()
+    assert pairer.add_target(1.00, 't1') is None
+    pairs = [pairer.add_source(1.00 + 0.01 * k, f's{k}') for k in range(1, 5)]
+    assert [(p.source, p.target) for p in pairs] == [(f's{k}', 't1') for k in range(1, 5)]
+    # A newer target closer to the next source takes over.
+    assert pairer.add_target(1.06, 't2').source == 's4'
+    assert pairer.add_source(1.07, 's5').target == 't2'
+    stats = pairer.stats
+    assert stats.pairs == 6 and stats.paired == 7  # 7 distinct messages in 6 pairs
+
+
+def test_reuse_never_repeats_a_pair_and_keeps_the_slop():
+    pairer = make_reuse(slop=0.03)
+    rnd = random.Random(11)
+    clock, seen, count = 0.0, set(), 0
+    for _ in range(3000):
+        clock += rnd.uniform(0.0, 0.04)
+        side = 'source' if rnd.random() < 0.6 else 'target'
+        add = pairer.add_source if side == 'source' else pairer.add_target
+        pair = add(clock, (side, clock))
+        if pair is not None:
+            assert pair.skew_s <= 0.03 + 1e-12
+            assert (pair.source, pair.target) not in seen
+            assert clock in (pair.source_stamp_s, pair.target_stamp_s)  # holds the new one
+            seen.add((pair.source, pair.target))
+            count += 1
+    stats = pairer.stats
+    waiting = pairer.waiting('source') + pairer.waiting('target')
+    assert stats.added == stats.paired + stats.pruned + stats.duplicates + waiting
+    assert stats.pairs == count > stats.paired / 2  # messages were used more than once
+    assert pairer.buffered('source') <= 10 and pairer.buffered('target') <= 10
+
+
+def test_reuse_off_is_the_single_use_policy():
+    events = [(i / 15.0, 'source') for i in range(30)] + [(i / 10.0, 'target') for i in range(20)]
+    events.sort()
+    counts = {}
+    for reuse in (False, True):
+        pairer = ApproximateTimePairer(sync_slop_s=0.04, reuse=reuse)
+        pairs = [pair for stamp, side in events
+                 if (pair := (pairer.add_source if side == 'source' else pairer.add_target)(
+                     stamp, (side, stamp))) is not None]
+        counts[reuse] = len(pairs)
+    # 15 Hz camera vs 10 Hz LiDAR: one pair per LiDAR frame, or about one per camera frame.
+    assert counts[False] == 20 and counts[True] >= 28
+
+
+def test_reuse_time_jump_clears_used_messages_too():
+    pairer = make_reuse()
+    pairer.add_target(5.0, 't_before')
+    assert pairer.add_source(5.01, 's').target == 't_before'
+    pairer.add_target(0.5, 't_after_loop')
+    assert pairer.add_source(5.02, 's2') is None  # must not meet the pre-loop target
+    assert pairer.stats.time_jumps == 1

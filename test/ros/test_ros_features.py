@@ -1,0 +1,144 @@
+"""RegisterNode describes each cloud once (the per-message feature cache), over the middleware.
+
+A registrar with the per-cloud / pair split (test/support/feature_support.py) counts its
+`describe` calls: a target cloud paired with several sources, or one pair registered again on
+request, is described once; what the node publishes from cached features equals an uncached
+`Registrar.register` of the same clouds; the cache stays bounded.
+"""
+from feature_support import CountingRegistrar, DescribingRegistrar
+import numpy as np
+import pytest
+from ros_support import (
+    NODE,
+    SOURCE_FRAME,
+    T_TARGET_SOURCE,
+    TARGET_FRAME,
+    cloud_msg,
+    factory_for,
+    offset_stamp,
+    publish_pair,
+    room_pair,
+    running,
+    setup_io,
+    small_clouds,
+    stamp_now,
+)
+from std_srvs.srv import Trigger
+
+from msg_adapters import stamp_to_nanoseconds, transform_to_matrix
+
+pytestmark = pytest.mark.ros
+
+
+def values_of(under_test):
+    return under_test.node.diagnostics_values()[2]
+
+
+def publish_target_then_sources(peer, source_pub, target_pub, sources, target, transforms,
+                                *, timeout_s=15.0):
+    """One target, then each source 10 ms later than the last (all within the 50 ms slop),
+    each published once the previous one's transform arrived; the stamps used."""
+    base_ns = peer.node.get_clock().now().nanoseconds
+    target_pub.publish(cloud_msg(target, TARGET_FRAME, offset_stamp(base_ns, 0.0)))
+    stamps = []
+    for index, source in enumerate(sources):
+        stamp = offset_stamp(base_ns, 0.01 * (index + 1))
+        source_pub.publish(cloud_msg(source, SOURCE_FRAME, stamp))
+        stamps.append(stamp)
+        assert peer.wait_for(lambda n=index + 1: len(transforms) >= n, timeout_s), \
+            f'no transform for source {index}'
+    return stamps
+
+
+def test_a_target_paired_with_n_sources_is_described_once(rng):
+    registrar = DescribingRegistrar(T_TARGET_SOURCE)
+    parameters = {'warmup': False, 'pair_reuse': True}
+    with running(registrar_factory=factory_for(registrar), parameters=parameters) as (
+            under_test, peer):
+        source_pub, target_pub, transforms = setup_io(peer, under_test)
+        sources = [small_clouds(rng)[0] for _ in range(4)]
+        target = small_clouds(rng)[1]
+        stamps = publish_target_then_sources(peer, source_pub, target_pub, sources, target,
+                                             transforms)
+        assert [m.header.stamp for m in transforms] == stamps
+        assert registrar.describes == {'source': 4, 'target': 1}
+        assert registrar.pair_calls == 4
+        values = values_of(under_test)
+        assert values['pairs'] == 4 and values['pairs_registered'] == 4
+        assert values['pairs_dropped_stale'] == 0
+        # each pair needed two clouds: 5 described, 3 times the target again
+        assert (values['feature_cache_misses'], values['feature_cache_hits']) == (5, 3)
+        for msg in transforms:
+            assert np.allclose(transform_to_matrix(msg), T_TARGET_SOURCE, atol=1e-9)
+
+
+def test_registering_the_latest_pair_again_describes_nothing_new(rng):
+    registrar = DescribingRegistrar(T_TARGET_SOURCE)
+    parameters = {'warmup': False, 'mode': 'on_demand'}
+    with running(registrar_factory=factory_for(registrar), parameters=parameters) as (
+            under_test, peer):
+        source_pub, target_pub, transforms = setup_io(peer, under_test)
+        source, target = small_clouds(rng)
+        publish_pair(peer, source_pub, target_pub, source, target)
+        assert peer.wait_for(lambda: values_of(under_test)['pairs'] == 1, 10.0)
+        assert not registrar.describes  # on_demand: nothing is described unasked
+        for _ in range(3):
+            response = peer.call(Trigger, f'{NODE}/register')
+            assert response.success, response.message
+        assert registrar.describes == {'source': 1, 'target': 1}
+        assert registrar.pair_calls == 3
+
+
+def test_cached_results_equal_uncached_registration_and_describe_once():
+    from vrhcf_core import Registrar
+
+    captured = {}
+
+    def factory(config, *, device, weights):
+        captured['config'] = config
+        captured['registrar'] = CountingRegistrar(Registrar(config, device='cpu'))
+        return captured['registrar']
+
+    rng = np.random.default_rng(21)
+    views = [room_pair(rng, source_points=6000, target_points=6000) for _ in range(3)]
+    sources, target = [source for source, _ in views], views[0][1]
+    parameters = {'preset': 'handcrafted', 'warmup': False, 'pair_reuse': True,
+                  'min_confidence': 0.0, 'min_inliers': 3, 'min_inlier_ratio': 0.0,
+                  'prior.max_deviation_deg': 0.0, 'prior.max_deviation_m': 0.0}
+    with running(registrar_factory=factory, parameters=parameters) as (under_test, peer):
+        source_pub, target_pub, transforms = setup_io(peer, under_test)
+        publish_target_then_sources(peer, source_pub, target_pub, sources, target, transforms,
+                                    timeout_s=120.0)
+        registrar = captured['registrar']
+        assert registrar.describes == {'source': 3, 'target': 1}
+    reference = Registrar(captured['config'], device='cpu')
+    assert len(registrar.results) == 3
+    for source, cached, msg in zip(sources, registrar.results, transforms):
+        direct = reference.register(source, target)
+        assert np.array_equal(cached.transformation, direct.transformation)
+        assert np.array_equal(cached.correspondences, direct.correspondences)
+        assert (cached.num_inliers, cached.confidence) == (direct.num_inliers,
+                                                           direct.confidence)
+        assert np.allclose(transform_to_matrix(msg), direct.transformation, atol=1e-9)
+
+
+def test_the_node_cache_is_bounded(rng):
+    registrar = DescribingRegistrar(T_TARGET_SOURCE)
+    parameters = {'warmup': False, 'feature_cache.max_clouds': 2}
+    with running(registrar_factory=factory_for(registrar), parameters=parameters) as (
+            under_test, peer):
+        source_pub, target_pub, transforms = setup_io(peer, under_test)
+        stamps = []
+        for index in range(5):
+            source, target = small_clouds(rng)
+            stamps.append(publish_pair(peer, source_pub, target_pub, source, target,
+                                       stamp=stamp_now(peer.node)))
+            assert peer.wait_for(lambda n=index + 1: len(transforms) >= n, 15.0)
+        cache = under_test.node.describer.cache
+        newest = {stamp_to_nanoseconds(stamp) for stamp in stamps[-2:]}
+        assert len(cache) == 4
+        assert {(key.side, key.stamp_ns) for key in cache.keys()} == {
+            (side, stamp) for side in ('source', 'target') for stamp in newest}
+        assert cache.stats.evictions == 6
+        assert registrar.describes == {'source': 5, 'target': 5}
+        assert values_of(under_test)['feature_cache_entries'] == 4

@@ -1,0 +1,150 @@
+"""What the register node's pipeline does with one job: describe, register, judge, publish.
+
+A `Job` is one pair (or the warm-up). `PairJobs.prepare` is the pipeline's first stage (the
+clouds' features through the cache, vrhcf_ros.features); `PairJobs.process` the second (the
+pair half of the registration, the estimator's decision, the outputs). Every pair handed to the
+pipeline ends in exactly one counter: registered, dropped as stale (`dropped`), an error
+(`failed`) or ``rejected.pair.registration_input``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+import threading
+import time
+import traceback
+from typing import Any, Callable, Mapping, Optional
+
+from msg_adapters import NS_PER_S
+from vrhcf_core.preprocess import InputError
+from vrhcf_ros.memory import trim_heap
+from vrhcf_ros.pairing import Pair
+from vrhcf_ros.status import RegistrationStats
+from vrhcf_ros.worker import Reply
+
+
+@dataclass
+class Job:
+    pair: Optional[Pair]  # None: warm the registrar up
+    reply: Optional[Reply] = None
+    features: Optional[tuple[Any, Any]] = None  # (source, target) once described
+    describe_s: float = 0.0  # spent describing them for this job
+
+
+@dataclass
+class PairJobs:
+    """The node's collaborators one job needs (the node builds one of these)."""
+
+    registrar: Any
+    estimator: Any  # vrhcf_ros.estimator.Estimator
+    describer: Optional[Callable[[Pair], tuple[Any, Any]]]  # vrhcf_ros.features.PairDescriber
+    lifecycle: Any  # vrhcf_ros.lifecycle.CalibrationLifecycle
+    publication: Any  # vrhcf_ros.publication.Publication
+    outputs: Any  # vrhcf_ros.outputs.Outputs
+    throttle: Any  # vrhcf_ros.throttle.Throttle
+    logger: Any
+    stats: RegistrationStats
+    stats_lock: threading.Lock
+    values: Callable[[], Mapping[str, Any]]  # the parameters in force
+    now_ns: Callable[[], int]  # the node clock
+
+    def dropped(self, job: Job) -> None:
+        """A newer job replaced ``job`` in a pipeline slot."""
+        if job.pair is None:  # a superseded warm-up is no dropped pair
+            return
+        with self.stats_lock:
+            self.stats.dropped_stale += 1
+        if job.reply is not None:
+            job.reply.set(False, 'superseded by a newer registration request')
+
+    def failed(self, error: Exception) -> None:
+        with self.stats_lock:
+            self.stats.errors += 1
+            self.stats.last_error = f'{type(error).__name__}: {error}'
+        self.throttle.warn('registration_error', 'registration failed: '
+                           + ''.join(traceback.format_exception(error)).rstrip(), error=True)
+
+    def prepare(self, job: Job) -> Optional[Job]:
+        """First stage: describe the pair's clouds (cached per message); None when done."""
+        if job.pair is None or self.outputs.closed:
+            return job
+        started = time.monotonic()
+        try:
+            job.features = self.describer(job.pair)
+        except InputError as error:
+            message = self._input_rejected(error)
+            if job.reply is not None:
+                job.reply.set(False, message)
+            return None
+        except Exception as error:
+            if job.reply is not None:
+                job.reply.set(False, f'registration failed: {type(error).__name__}: {error}')
+            raise
+        job.describe_s = time.monotonic() - started
+        return job
+
+    def run(self, job: Job) -> None:
+        """Both stages in the calling thread (the pipeline with one stage)."""
+        prepared = self.prepare(job)
+        if prepared is not None:
+            self.process(prepared)
+
+    def process(self, job: Job) -> None:
+        """Second (or only) stage: warm up, or register the pair and publish."""
+        if job.pair is None:
+            started = time.monotonic()
+            self.registrar.warmup()
+            trim_heap()
+            self.logger.info(f'registrar warmed up in {time.monotonic() - started:.2f} s')
+            return
+        try:
+            success, message = self._register(job)
+            if job.reply is not None:
+                job.reply.set(success, message)
+        except Exception as error:
+            if job.reply is not None:
+                job.reply.set(False, f'registration failed: {type(error).__name__}: {error}')
+            raise
+        finally:
+            if job.reply is not None:
+                job.reply.set(False, 'registration did not finish')
+            trim_heap()  # the RSS back to the working set (vrhcf_ros.memory)
+
+    def _input_rejected(self, error: InputError) -> str:
+        with self.stats_lock:
+            self.stats.rejected['pair.registration_input'] += 1
+        self.throttle.warn('registration_input', f'pair rejected by the registrar: {error}')
+        return f'input rejected by the registrar: {error}'
+
+    def _register(self, job: Job) -> tuple[bool, str]:
+        """Register one pair and publish what passes the gate; returns (success, summary)."""
+        if self.outputs.closed:
+            return False, 'node is shutting down'
+        values = self.values()
+        source, target = job.pair.source, job.pair.target
+        self.lifecycle.ensure_prior(target.frame_id, source.frame_id, values)
+        try:
+            outcome = self.estimator.register(source, target, values, features=job.features)
+        except InputError as error:
+            return False, self._input_rejected(error)
+        if self.outputs.closed:
+            return False, 'node is shutting down'
+        if not outcome.accepted:
+            with self.stats_lock:
+                self.stats.record(outcome, describe_s=job.describe_s)
+            self.throttle.warn(f'quality.{outcome.reason}', f'result rejected by the quality '
+                               f'gate ({outcome.text}); keeping the last good transform')
+            return False, f'rejected by the quality gate: {outcome.text} ({outcome.summary})'
+        # Counted once sent, so a registered count never runs ahead of the outputs.
+        if not self.publication.accepted(outcome, source, target, values):
+            return False, 'node is shutting down'
+        latency_s = (self.now_ns() - source.stamp_ns) / NS_PER_S
+        with self.stats_lock:
+            self.stats.record(outcome, describe_s=job.describe_s)
+            self.stats.record_published(latency_s, time.monotonic())
+        estimate, text = outcome.estimate, ''
+        if estimate is not None:
+            text = (f'; calibration {estimate.num_inliers}/{estimate.num_samples} samples, '
+                    f'spread {estimate.rotation_spread_deg:.2f} deg / '
+                    f'{estimate.translation_spread_m:.3f} m, converged={estimate.converged}')
+        return True, (f'published {target.frame_id} <- {source.frame_id}: {outcome.summary}, '
+                      f'latency {latency_s:.2f} s{text}')

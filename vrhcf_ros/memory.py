@@ -1,0 +1,57 @@
+"""Keep the node's resident memory at its working set (glibc malloc tuning, Linux only).
+
+A registration allocates and frees a few hundred MB of numpy/torch temporaries (voxelized
+patches, similarity and consistency matrices). glibc keeps freed heap memory for reuse, spread
+over one arena per thread that ever allocated concurrently, so without help the RSS climbs to
+the high-water mark of every arena and stays there:
+
+- `limit_arenas` caps the number of malloc arenas (``M_ARENA_MAX``); call it before threads
+  start allocating (the node's ``main`` does);
+- `trim_heap` hands free heap pages back to the OS (``malloc_trim(0)``); the node calls it after
+  each registration, which costs milliseconds.
+
+Both are no-ops returning False where glibc is not the allocator (musl, macOS, Windows).
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+from typing import Optional
+
+_LOG = logging.getLogger(__name__)
+_M_ARENA_MAX = -8  # from glibc's malloc.h
+_UNSET = object()
+_libc: object = _UNSET
+
+
+def _glibc() -> Optional[ctypes.CDLL]:
+    global _libc
+    if _libc is _UNSET:
+        _libc = None
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6')
+            if hasattr(libc, 'malloc_trim') and hasattr(libc, 'mallopt'):
+                _libc = libc
+        except OSError:
+            _LOG.debug('no C library with malloc_trim: heap tuning off')
+    return _libc  # type: ignore[return-value]
+
+
+def available() -> bool:
+    """True when the allocator is glibc's (the functions here do something)."""
+    return _glibc() is not None
+
+
+def limit_arenas(count: int) -> bool:
+    """Use at most ``count`` malloc arenas from now on; True when glibc took it."""
+    if count < 1:
+        raise ValueError(f'count must be >= 1, got {count}')
+    libc = _glibc()
+    return bool(libc is not None and libc.mallopt(_M_ARENA_MAX, int(count)))
+
+
+def trim_heap() -> bool:
+    """Return free heap memory to the OS; True when some was released."""
+    libc = _glibc()
+    return bool(libc is not None and libc.malloc_trim(0))
