@@ -8,7 +8,7 @@
     preset: auto                # auto (fast with shipped weights, else handcrafted) | fast | paper | handcrafted
     device: auto                # auto | cpu | cuda
     weights: ""                 # empty: the weights shipped for the preset
-    torch_threads: 0            # 0: torch default; 1 is often faster on a small shared CPU
+    torch_threads: 1            # 0: torch default (one per core); 1 is faster on a shared CPU
     warmup: true
     seed: 0
 
@@ -17,6 +17,15 @@
     input_queue_depth: 5
     sync_slop: 0.05             # s between paired source and target stamps
     pair_queue_size: 10
+    pair_reuse: false           # true: a cloud may pair again with later clouds of the other stream
+
+    # Registration: each cloud is described once (cached per message). With free cores,
+    # pipeline: true describes the newest pair while the previous one is matched and published,
+    # feature_threads: 2 describes a pair's two clouds at once (both raise the peak memory).
+    pipeline: false
+    feature_threads: 1
+    feature_cache.max_clouds: 3 # described clouds kept per input
+    feature_cache.max_mb: 128.0
 
     # Bad-input rejection.
     min_input_points: 100
@@ -28,7 +37,7 @@
     # not judge quality again). confidence is the calibrated probability that the pose is right.
     min_inliers: 10
     min_inlier_ratio: 0.0
-    min_confidence: 0.5
+    min_confidence: 0.8
 
     # Outputs.
     # tf (needs tf2_ros and tf2_msgs, present in a ROS install). calibrate mode: the calibration

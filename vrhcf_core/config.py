@@ -259,7 +259,9 @@ class AcceptanceConfig:
 
     min_inliers: int = 10
     min_inlier_ratio: float = 0.0
-    min_confidence: float = 0.5
+    # vrhcf fit-confidence operating table (MODEL_CARD.md): 0.8 accepted 83 % of the right
+    # results and 0.4 % of all results wrong; 0.7 accepted 90 % but 3.1 % wrong
+    min_confidence: float = 0.8
     overlap_threshold_m: float = 0.1  # fitness: share of points within this of the other cloud
     confidence_model: str = ''  # JSON path; '' = the preset's shipped model (else fast's)
 
