@@ -1,12 +1,24 @@
 """Latency and memory of a running register_node under live 10-15 Hz input.
 
-    .venv/bin/python benchmarks/bench_node.py --preset fast --duration 300
+    .venv/bin/python benchmarks/bench_node.py --preset fast --duration 60
+    .venv/bin/python benchmarks/bench_node.py --preset fast --duration 600 -p torch_threads:=2
 
 Streams simulated rig clouds (depth camera 15 Hz organized 640x480 with NaN and rgb, LiDAR
 10 Hz os64 with intensity and ring) into a `register_node` subprocess with best-effort QoS and
-reports the message-stamp -> transform-received latency, the node's counters from
-/diagnostics and its resident memory every 10 s. Needs the ROS environment of `make env`
-(AMENT_PREFIX_PATH=.venv); isolates itself with a random ROS_DOMAIN_ID.
+reports:
+
+- latency from the source cloud's stamp to the transform's arrival here (p50 / p95 / max);
+- the node's counters from /diagnostics: pairs, registered, dropped as stale (and their share of
+  the pairs), quality rejects, the per-message feature cache (hit rate = pairs' clouds found
+  described / all clouds the pairs needed);
+- the node's resident memory, sampled every 0.25 s: min / max, the fitted trend in MB per
+  minute after the first 10 s, and the peak of the first and of the second half (a leak raises
+  the later peaks; the RSS swings with every registration in flight); the same for the RSS less
+  its file-backed pages (the shared libraries' code: ~170 MB of torch and Open3D).
+
+`-p name:=value` passes a parameter to the node (repeatable). Needs the ROS environment of
+`make env` (AMENT_PREFIX_PATH=.venv); isolates itself with a random ROS_DOMAIN_ID. The CPU load
+of the machine while it runs is printed (`os.getloadavg`): compare runs at similar load only.
 """
 from __future__ import annotations
 
@@ -14,15 +26,37 @@ import argparse
 import os
 from pathlib import Path
 import random
-import statistics
 import subprocess
 import sys
 import threading
 import time
 
+import numpy as np
+
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(101, 200)))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'test'))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'test' / 'support'))
+RSS_PERIOD_S = 0.25
+
+
+def rss_summary(samples: list[tuple[float, float]], *, settle_s: float = 10.0) -> dict:
+    """min / max / trend (MB per minute, fitted after ``settle_s``) / half peaks of (s, MB)."""
+    data = np.array(samples, dtype=np.float64).reshape(-1, 2)
+    late = data[data[:, 0] >= settle_s]
+    trend = float(60.0 * np.polyfit(late[:, 0], late[:, 1], 1)[0]) if len(late) >= 3 else np.nan
+    middle = late[0, 0] + (late[-1, 0] - late[0, 0]) / 2.0 if len(late) else np.nan
+    first, second = late[late[:, 0] < middle, 1], late[late[:, 0] >= middle, 1]
+    return {'min': float(data[:, 1].min()), 'max': float(data[:, 1].max()),
+            'trend_mb_per_min': trend,
+            'peak_first_half': float(first.max()) if len(first) else np.nan,
+            'peak_second_half': float(second.max()) if len(second) else np.nan}
+
+
+def _number(values: dict, key: str) -> float:
+    try:
+        return float(values.get(key, 'nan'))
+    except ValueError:
+        return float('nan')
 
 
 def main() -> int:
@@ -30,6 +64,8 @@ def main() -> int:
     parser.add_argument('--preset', default='auto')
     parser.add_argument('--duration', type=float, default=60.0)
     parser.add_argument('--lidar', default='os64')
+    parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                        help='node parameter (repeatable)')
     args = parser.parse_args()
 
     from diagnostic_msgs.msg import DiagnosticArray
@@ -54,10 +90,12 @@ def main() -> int:
             for f in frames if f.sensor == 'camera'][:6]
     lids = [lidar_msg(f.data, 'lidar', offset_stamp(0, 1.0))
             for f in frames if f.sensor == 'lidar'][:4]
-    node = subprocess.Popen(
-        [sys.executable, '-m', 'vrhcf_ros.register_node', '--ros-args', '-p',
-         f'preset:={args.preset}', '-p', 'device:=cpu'],
-        env=ros_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node_params = [f'preset:={args.preset}', 'device:=cpu', *args.param]
+    command = [sys.executable, '-m', 'vrhcf_ros.register_node', '--ros-args']
+    for param in node_params:
+        command += ['-p', param]
+    node = subprocess.Popen(command, env=ros_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(node.stdout), daemon=True).start()
     proc = psutil.Process(node.pid)
@@ -66,17 +104,19 @@ def main() -> int:
     diags = peer.collect(DiagnosticArray, '/diagnostics')
     source_pub = peer.publisher(PointCloud2, 'source/points', BEST_EFFORT)
     target_pub = peer.publisher(PointCloud2, 'target/points', BEST_EFFORT)
-    if not peer.wait_for(lambda: any('warmed up' in line for line in lines), 60):
+    if not peer.wait_for(lambda: any('warmed up' in line for line in lines), 90):
         print(''.join(lines), file=sys.stderr)
         return 1
     peer.wait_for_subscribers(source_pub)
     peer.wait_for_subscribers(target_pub)
     time.sleep(1.0)
+    load_before = os.getloadavg()
+    rss_before = proc.memory_info().rss / 2**20
     start = time.monotonic()
     # per stream: publisher, frames, period (camera 15 Hz, LiDAR 10 Hz), next due time, sent
     streams = [[source_pub, cams, 1 / 15, start, 0], [target_pub, lids, 1 / 10, start, 0]]
     next_rss = start
-    rss = []
+    rss, anon = [], []  # (s, MiB): resident, and resident less file-backed pages
     while time.monotonic() - start < args.duration:
         now = time.monotonic()
         for stream in streams:
@@ -87,26 +127,56 @@ def main() -> int:
                 pub.publish(msg)
                 stream[3:] = [due + period, sent + 1]
         if now >= next_rss:
-            rss.append((now - start, proc.memory_info().rss / 2**20))
-            next_rss += 10.0
-        time.sleep(max(0.0, min(s[3] for s in streams) - time.monotonic()))
+            memory = proc.memory_info()
+            rss.append((now - start, memory.rss / 2**20))
+            anon.append((now - start, (memory.rss - memory.shared) / 2**20))
+            next_rss += RSS_PERIOD_S
+        time.sleep(max(0.0, min(min(s[3] for s in streams), next_rss) - time.monotonic()))
+    published_until = time.time()
     time.sleep(8.0)
-    rss.append((time.monotonic() - start, proc.memory_info().rss / 2**20))
+    rss_after = proc.memory_info().rss / 2**20  # 8 s after the input stopped
+    load_after = os.getloadavg()
     arrivals = peer.arrivals['/vrhcf_register/transform']
-    latency = [arrivals[i] - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
-               for i, m in enumerate(transforms)]
+    latency = np.array([arrivals[i] - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
+                        for i, m in enumerate(transforms)
+                        if m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 < published_until])
     values = {kv.key: kv.value for kv in diags[-1].status[0].values}
-    print(f"preset={values['preset']} published camera {streams[0][4]} lidar {streams[1][4]}; "
-          f"received "
-          f"{values['source_received']}/{values['target_received']}; pairs {values['pairs']} "
-          f"registered {values['pairs_registered']} accepted {values['pairs_accepted']} "
-          f"dropped_stale {values['pairs_dropped_stale']} "
+    pairs = int(values['pairs'])
+    stale = int(values['pairs_dropped_stale'])
+    print(f"preset={values['preset']} params {' '.join(args.param) or '(defaults)'}; published "
+          f"camera {streams[0][4]} lidar {streams[1][4]} in {args.duration:.0f} s; received "
+          f"{values['source_received']}/{values['target_received']}; pairs {pairs} registered "
+          f"{values['pairs_registered']} accepted {values['pairs_accepted']} dropped_stale "
+          f"{stale} ({stale / pairs if pairs else float('nan'):.0%} of the pairs) "
           f"quality_rejects {values['quality_rejected_total']}")
-    if latency:
-        print(f'latency stamp->transform: n={len(latency)} median '
-              f'{statistics.median(latency):.3f} s, min {min(latency):.3f}, max '
-              f'{max(latency):.3f}; last registration {values["last_registration_s"]} s')
-    print('rss MiB:', ', '.join(f'{t:.0f}s:{m:.0f}' for t, m in rss))
+    hits, misses = _number(values, 'feature_cache_hits'), _number(values, 'feature_cache_misses')
+    if hits + misses > 0:
+        print(f'feature cache: {hits:.0f} hits / {hits + misses:.0f} clouds the described pairs '
+              f'needed = hit rate {hits / (hits + misses):.0%}; {misses:.0f} clouds described; '
+              f"holds {values.get('feature_cache_entries', '?')} clouds, "
+              f"{_number(values, 'feature_cache_mb'):.1f} MB; last describe "
+              f"{_number(values, 'last_describe_s'):.2f} s, last pair half "
+              f"{_number(values, 'last_pair_s'):.2f} s")
+    if len(latency):
+        print(f'latency stamp->transform: n={len(latency)} p50 {np.percentile(latency, 50):.3f} '
+              f's, p95 {np.percentile(latency, 95):.3f} s, min {latency.min():.3f}, max '
+              f'{latency.max():.3f}; last registration {values["last_registration_s"]} s')
+    else:
+        print('latency stamp->transform: no transform received')
+    summary = rss_summary(rss)
+    print(f"rss MiB: before input {rss_before:.0f}, 8 s after it {rss_after:.0f}; while it "
+          f"streamed: min {summary['min']:.0f}, max "
+          f"{summary['max']:.0f}, trend {summary['trend_mb_per_min']:+.1f} MB/min after 10 s, "
+          f"peak first half {summary['peak_first_half']:.0f}, second half "
+          f"{summary['peak_second_half']:.0f}")
+    private = rss_summary(anon)
+    print(f"rss less file-backed pages (shared libraries) MiB: min {private['min']:.0f}, max "
+          f"{private['max']:.0f}, trend {private['trend_mb_per_min']:+.1f} MB/min")
+    every_10_s = int(round(10.0 / RSS_PERIOD_S))
+    print('rss trace (s: MiB):', ', '.join(f'{t:.0f}:{m:.0f}' for t, m in rss[::every_10_s]))
+    print(f'load average (1, 5, 15 min) before {load_before[0]:.2f} {load_before[1]:.2f} '
+          f'{load_before[2]:.2f}, after {load_after[0]:.2f} {load_after[1]:.2f} '
+          f'{load_after[2]:.2f}')
     node.send_signal(2)
     print('exit', node.wait(10))
     peer.close()

@@ -78,10 +78,12 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
               choices=DEVICES),
     ParamSpec('weights', '', 'Path to 3DCCN weights; empty = the weights shipped for the preset.',
               read_only=True),
-    ParamSpec('torch_threads', 0,
+    ParamSpec('torch_threads', 1,
               "CPU threads for torch (descriptor network, matching, filtering); 0 = torch's "
-              'default. 1 is often faster on a small CPU shared with other nodes.',
-              read_only=True, min_value=0, max_value=256),
+              'default (one per core). 1: on a CPU shared with other processes a multi-threaded '
+              "torch waits for its descheduled threads at every operation (benchmarks/"
+              'bench_node.py on 2 shared cores: median latency 9.8 s with 2 threads, 2.8 s with '
+              '1).', read_only=True, min_value=0, max_value=256),
     ParamSpec('warmup', True,
               'Run one small registration at start so the first real pair is not slowed by '
               'lazy library initialisation.', read_only=True),
@@ -111,13 +113,15 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('feature_cache.max_mb', 128.0,
               'Memory the described clouds may hold in all (least recently used out first).',
               read_only=True, min_value=1.0, max_value=100_000.0),
-    ParamSpec('pipeline', True,
-              "Describe the newest pair's clouds while the previous pair is matched and "
-              'published (two worker threads); false: one thread does both, one pair at a time '
-              '(lower peak memory, longer cycle).', read_only=True),
-    ParamSpec('feature_threads', 2,
-              "Threads describing a pair's two clouds: 2 = both at once (source and target), "
-              '1 = one after the other.', read_only=True, min_value=1, max_value=2),
+    ParamSpec('pipeline', False,
+              "true: describe the newest pair's clouds while the previous pair is matched and "
+              'published (two worker threads; more throughput with free cores, more peak '
+              'memory); false: one worker thread, one pair at a time.', read_only=True),
+    ParamSpec('feature_threads', 1,
+              "Threads describing a pair's two clouds: 2 = source and target at once (faster "
+              'with two free cores), 1 = one after the other. On 2 cores shared with other '
+              'work 1 gave the lower latency and ~100 MB less peak memory.', read_only=True,
+              min_value=1, max_value=2),
     # The acceptance: these configure the library's AcceptanceConfig (Registrar.set_acceptance),
     # the one gate (vrhcf_core.scoring.judge); the node does not judge quality again.
     ParamSpec('min_inliers', _ACCEPTANCE.min_inliers,

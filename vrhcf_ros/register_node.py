@@ -17,11 +17,11 @@ min_* parameters, is the one gate; the node adds only the prior):
 Services (std_srvs/Trigger): ``~/register``, ``~/save_calibration``, ``~/reset_calibration``.
 Parameters (vrhcf_ros.params) are validated in the on-set and applied in the post-set callback.
 Threading: cloud callbacks in one mutually exclusive group (the pairer is not thread safe),
-services and the diagnostics timer in a MultiThreadedExecutor, registration in a pipeline of two
-latest-wins worker threads (vrhcf_ros.worker.Pipeline): the newest pair's clouds are described
-(both at once, each once per message: vrhcf_ros.features) while the previous pair is matched,
-filtered and published; every publish goes through vrhcf_ros.outputs, which refuses once
-shutdown has begun.
+services and the diagnostics timer in a MultiThreadedExecutor, registration in a latest-wins
+worker thread that describes each cloud once per message (vrhcf_ros.features) and registers the
+pair (vrhcf_ros.jobs); with ``pipeline`` two such threads (vrhcf_ros.worker.Pipeline) describe
+the newest pair while the previous one is matched and published. Every publish goes through
+vrhcf_ros.outputs, which refuses once shutdown has begun.
 """
 from __future__ import annotations
 
@@ -448,8 +448,9 @@ class RegisterNode(Node):
 def main(args: Optional[list[str]] = None, *,
          registrar_factory: Optional[RegistrarFactory] = None) -> int:
     """Run the node until SIGINT/SIGTERM; returns the process exit status."""
-    # Before any thread allocates: one arena per worker thread kept each one's high-water mark
-    # (RSS +500 MB in 40 s with the two pipeline stages running at once; flat with 2).
+    # Before the threads allocate: with one malloc arena per thread each keeps its high-water
+    # mark (benchmarks/bench_node.py: RSS 510 -> 1600 MB in 60 s with both pipeline stages
+    # busy; +21 MB/min with 2 arenas and a trim after each job).
     limit_arenas(MALLOC_ARENAS)
     return spin.run(lambda: RegisterNode(registrar_factory=registrar_factory), name=NODE_NAME,
                     args=args, startup_errors=(StartupError,))

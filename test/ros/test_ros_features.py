@@ -50,9 +50,11 @@ def publish_target_then_sources(peer, source_pub, target_pub, sources, target, t
     return stamps
 
 
-def test_a_target_paired_with_n_sources_is_described_once(rng):
+@pytest.mark.parametrize('pipeline, feature_threads', [(False, 1), (True, 2)])
+def test_a_target_paired_with_n_sources_is_described_once(rng, pipeline, feature_threads):
     registrar = DescribingRegistrar(T_TARGET_SOURCE)
-    parameters = {'warmup': False, 'pair_reuse': True}
+    parameters = {'warmup': False, 'pair_reuse': True, 'pipeline': pipeline,
+                  'feature_threads': feature_threads}
     with running(registrar_factory=factory_for(registrar), parameters=parameters) as (
             under_test, peer):
         source_pub, target_pub, transforms = setup_io(peer, under_test)
@@ -70,6 +72,10 @@ def test_a_target_paired_with_n_sources_is_described_once(rng):
         assert (values['feature_cache_misses'], values['feature_cache_hits']) == (5, 3)
         for msg in transforms:
             assert np.allclose(transform_to_matrix(msg), T_TARGET_SOURCE, atol=1e-9)
+        stages = {name for _, name in registrar.threads}
+        assert len(under_test.node.worker.stages) == (2 if pipeline else 1)
+        # the first pair's target in the helper thread with feature_threads 2
+        assert ('vrhcf-describe-target' in stages) == (feature_threads == 2)
 
 
 def test_registering_the_latest_pair_again_describes_nothing_new(rng):
