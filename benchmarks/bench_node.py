@@ -52,6 +52,10 @@ def rss_summary(samples: list[tuple[float, float]], *, settle_s: float = 10.0) -
             'peak_second_half': float(second.max()) if len(second) else np.nan}
 
 
+def _median(values: list[float]) -> float:
+    return float(np.median(values))
+
+
 def _number(values: dict, key: str) -> float:
     try:
         return float(values.get(key, 'nan'))
@@ -64,6 +68,9 @@ def main() -> int:
     parser.add_argument('--preset', default='auto')
     parser.add_argument('--duration', type=float, default=60.0)
     parser.add_argument('--lidar', default='os64')
+    parser.add_argument('--profile', action='store_true',
+                        help="after the run, time the registrar's stages on these clouds "
+                             '(in this process, torch on one thread like the node)')
     parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
                         help='node parameter (repeatable)')
     args = parser.parse_args()
@@ -180,7 +187,50 @@ def main() -> int:
     node.send_signal(2)
     print('exit', node.wait(10))
     peer.close()
+    if args.profile:
+        profile(args.preset, cams, lids)
     return 0
+
+
+def profile(preset: str, cams: list, lids: list, *, repeats: int = 3) -> None:
+    """Median seconds per stage of describing one camera and one LiDAR cloud of the stream and
+    of the pair half, as the node runs them (vrhcf_core.Registrar, torch on one thread)."""
+    import torch
+
+    from msg_adapters import pointcloud2_to_xyz
+    from vrhcf_core import Registrar, RegistrationConfig
+    from vrhcf_core.registrar import default_preset
+
+    torch.set_num_threads(1)
+    registrar = Registrar(RegistrationConfig.preset(
+        default_preset() if preset == 'auto' else preset), device='cpu')
+    registrar.warmup()
+    source, target = pointcloud2_to_xyz(cams[0]), pointcloud2_to_xyz(lids[0])
+    runs = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        source_features = registrar.describe(source, side='source')
+        source_s = time.perf_counter() - started
+        started = time.perf_counter()
+        target_features = registrar.describe(target, side='target')
+        _ = target_features.tree  # the node builds it while describing too
+        target_s = time.perf_counter() - started
+        started = time.perf_counter()
+        result = registrar.register_features(source_features, target_features)
+        runs.append((source_s, target_s, time.perf_counter() - started, source_features.timings,
+                     target_features.timings, result.timings))
+    print(f'profile ({registrar.config.name}, median of {repeats}): camera {len(source)} points '
+          f'-> {len(source_features.points)} after preprocessing, '
+          f'{len(source_features.keypoints)} keypoints; LiDAR {len(target)} -> '
+          f'{len(target_features.points)}, {len(target_features.keypoints)} keypoints')
+    for name, index in (('describe camera', 0), ('describe LiDAR', 1)):
+        stages = ', '.join(f'{key} {_median([run[3 + index][key] for run in runs]):.3f}'
+                           for key in runs[0][3 + index])
+        print(f'  {name}: {_median([run[index] for run in runs]):.3f} s ({stages})')
+    pair_keys = ('matching', 'filtering', 'pose', 'refine', 'scoring')
+    stages = ', '.join(f'{key} {_median([run[5].get(key, 0.0) for run in runs]):.3f}'
+                       for key in pair_keys)
+    print(f'  pair half: {_median([run[2] for run in runs]):.3f} s ({stages})')
 
 
 if __name__ == '__main__':
