@@ -24,6 +24,7 @@ def _pairs(count):
     return pairs
 
 
+@pytest.mark.timeout(900)  # a local Ray cluster starts in 10-60 s on a loaded 2-core machine
 def test_ray_engine_on_two_local_workers_matches_the_serial_run():
     pytest.importorskip('ray', reason='ray is in the test extra; install .[test]')
     pairs = _pairs(3)
