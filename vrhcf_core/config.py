@@ -18,9 +18,9 @@ from vrhcf_core.errors import VrhcfError
 __all__ = [
     'AcceptanceConfig', 'ConfigError', 'DESCRIPTOR_KINDS', 'DescriptorConfig', 'FILTER_METHODS',
     'FilterConfig', 'INPUT_TRANSFORMS', 'KEYPOINT_METHODS', 'KeypointConfig', 'MATCHING_METHODS',
-    'MatchingConfig', 'NORMALIZATION_METHODS', 'NetworkConfig', 'POOLINGS', 'POSE_METHODS',
-    'PatchConfig', 'PoseConfig', 'PreprocessConfig', 'PRESETS', 'RegistrationConfig',
-    'VoxelGridConfig',
+    'MatchingConfig', 'NETWORK_PRECISIONS', 'NORMALIZATION_METHODS', 'NetworkConfig', 'POOLINGS',
+    'POSE_METHODS', 'PatchConfig', 'PoseConfig', 'PreprocessConfig', 'PRESETS',
+    'RegistrationConfig', 'VoxelGridConfig',
 ]
 
 # The method names of the stages, defined here once: the configs validate against them and the
@@ -31,6 +31,7 @@ NORMALIZATION_METHODS = ('msn', 'sphere', 'none')  # voxelization.py
 INPUT_TRANSFORMS = ('none', 'sqrt')  # network.py
 POOLINGS = ('lat_lon', 'longitude')  # network.py
 DESCRIPTOR_KINDS = ('network', 'handcrafted', 'fpfh')  # descriptors.py
+NETWORK_PRECISIONS = ('auto', 'fp32', 'bf16')  # inference.py
 MATCHING_METHODS = ('scg', 'mnn', 'nn')  # matching.py
 FILTER_METHODS = ('hcf', 'hcf_layers', 'seeded', 'sc2', 'none')  # filtering.py
 POSE_METHODS = ('svd', 'ransac')  # pose.py
@@ -159,9 +160,14 @@ class DescriptorConfig:
     # keypoints, radius patches.radius_m: the point-based 'without SV' ablation)
     kind: str = 'network'
     batch_size: int = 256
+    # the network at inference (inference.py): 'auto' = bfloat16 on a CPU with bf16 units
+    # (about 3x faster, descriptors within cosine 0.9999), float32 elsewhere; 'fp32' gives the
+    # training network's results to float rounding
+    precision: str = 'auto'
 
     def __post_init__(self) -> None:
         _choice(self.kind, 'descriptor.kind', DESCRIPTOR_KINDS)
+        _choice(self.precision, 'descriptor.precision', NETWORK_PRECISIONS)
         _check(self.batch_size >= 1, 'batch_size', f'must be >= 1, got {self.batch_size}')
 
 

@@ -128,12 +128,19 @@ def resolve_device(device: str) -> str:
 
 
 class DescriptorExtractor:
-    """Grids (K, R, Lat, Lon) -> descriptors (K, D), L2-normalized float32."""
+    """Grids (K, R, Lat, Lon) -> descriptors (K, D), L2-normalized float32.
 
-    def __init__(self, model=None, *, device: str = 'cpu', batch_size: int = 256) -> None:
+    `model` is the trained `CylindricalConvNet` (kept as `self.model`); descriptors come from its
+    inference twin (`inference.fuse_for_inference`) at `precision`, built on first use.
+    """
+
+    def __init__(self, model=None, *, device: str = 'cpu', batch_size: int = 256,
+                 precision: str = 'auto') -> None:
         self.model = model
         self.device = device
         self.batch_size = batch_size
+        self.precision = precision
+        self._runner = None
         if model is not None:
             self.model = model.to(device).eval()
 
@@ -142,17 +149,27 @@ class DescriptorExtractor:
         """The DESCRIPTOR_KINDS entry this extractor computes ('fpfh' is `describe_fpfh`)."""
         return 'handcrafted' if self.model is None else 'network'
 
+    @property
+    def runner(self):
+        """The network that computes descriptors (`FusedInferenceNet`), built once."""
+        if self._runner is None and self.model is not None:
+            from vrhcf_core.inference import fuse_for_inference
+
+            self._runner = fuse_for_inference(self.model, self.precision)
+        return self._runner
+
     def __call__(self, grids: np.ndarray) -> np.ndarray:
         if self.model is None:
             return _handcrafted(grids)
         import torch
 
+        runner = self.runner
         outputs = []
         with torch.inference_mode():
             for start in range(0, grids.shape[0], self.batch_size):
                 batch = torch.from_numpy(
                     np.ascontiguousarray(grids[start:start + self.batch_size])).to(self.device)
-                outputs.append(self.model(batch).float().cpu().numpy())
+                outputs.append(runner(batch).float().cpu().numpy())
         if not outputs:
             dim = int(getattr(self.model, 'descriptor_dim', 32))
             return np.zeros((0, dim), dtype=np.float32)

@@ -180,7 +180,8 @@ class Registrar:
         if self.config.descriptor.kind == 'network':
             model = _load_model(self.config, weights, self.device)
         self.extractor = DescriptorExtractor(model, device=self.device,
-                                             batch_size=self.config.descriptor.batch_size)
+                                             batch_size=self.config.descriptor.batch_size,
+                                             precision=self.config.descriptor.precision)
         self.confidence_model = _load_confidence(self.config)
 
     @property

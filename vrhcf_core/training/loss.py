@@ -41,7 +41,9 @@ def hardest_contrastive_loss(anchor, positive, positions=None, *, pos_margin=POS
 def describe_grids(model, grids: np.ndarray, *, device: str, batch_size: int = 512) -> np.ndarray:
     """Descriptors (N, D) of grids (N, R, Lat, Lon); model None = handcrafted (flattened)."""
     was_training = model.training if model is not None else False
-    extractor = DescriptorExtractor(model, device=device, batch_size=batch_size)
+    # float32: validation measures the training network itself, not its bf16 inference twin
+    extractor = DescriptorExtractor(model, device=device, batch_size=batch_size,
+                                    precision='fp32')
     out = extractor(grids)
     if model is not None and was_training:
         model.train()

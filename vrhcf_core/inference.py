@@ -1,0 +1,151 @@
+"""The trained 3DCCN as an inference-only network: BatchNorm folded, padding hoisted, bf16 on CPU.
+
+`CylindricalConvNet` is the training network. At inference three things cost more than they
+need to on a CPU (measured by `benchmarks/bench_network.py --inference`, one thread, 3000 patches
+of the `fast` grid):
+
+- every layer wraps longitude by concatenation (a copy of the whole activation per layer, a
+  quarter of the time) — here each stage wraps once by the stage's total reach and the layers
+  then run unpadded along longitude; a convolution of a periodic signal is periodic, so the
+  result is the same;
+- BatchNorm in eval mode is an affine map per channel, folded here into the preceding
+  convolution's weight and bias;
+- float32: on CPUs with bf16 units (oneDNN, AVX512-BF16 / AMX) the convolutions run in bfloat16
+  with channels-last activations, about 3x faster than the training network in float32, with
+  descriptors within a cosine of 0.9999 of the float32 ones (`test/core/test_inference.py`).
+
+`fuse_for_inference(net, precision)` builds it; the weights are copied, so the training network
+is untouched. Precision 'auto' picks bf16 on a CPU that oneDNN runs bf16 on, float32 otherwise
+(and on CUDA, where the float32 path keeps results identical to the training network).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+from vrhcf_core.config import NETWORK_PRECISIONS
+from vrhcf_core.network import CylindricalConvNet, circular_pad_longitude
+
+__all__ = ['FusedInferenceNet', 'NETWORK_PRECISIONS', 'bf16_supported', 'fuse_for_inference',
+           'resolve_precision']
+
+
+def bf16_supported() -> bool:
+    """True where oneDNN runs bfloat16 convolutions natively on this CPU."""
+    try:
+        return bool(torch.backends.mkldnn.is_available()
+                    and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def resolve_precision(precision: str, device: str = 'cpu') -> str:
+    """'auto' -> 'bf16' on a bf16-capable CPU, else 'fp32'; explicit values are checked."""
+    if precision not in NETWORK_PRECISIONS:
+        raise ValueError(f'precision must be one of {NETWORK_PRECISIONS}, got {precision!r}')
+    if precision == 'auto':
+        return 'bf16' if str(device) == 'cpu' and bf16_supported() else 'fp32'
+    return precision
+
+
+def _fold(conv: nn.Module, norm: nn.Module | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight and bias of `norm(conv(x))` as one convolution (eval-mode BatchNorm)."""
+    weight = conv.weight.detach().clone()
+    bias = (conv.bias.detach().clone() if conv.bias is not None
+            else torch.zeros(weight.shape[0], dtype=weight.dtype, device=weight.device))
+    if norm is not None:
+        scale = torch.rsqrt(norm.running_var + norm.eps)
+        if norm.weight is not None:
+            scale = scale * norm.weight.detach()
+        bias = (bias - norm.running_mean) * scale
+        if norm.bias is not None:
+            bias = bias + norm.bias.detach()
+        weight = weight * scale.view(-1, *([1] * (weight.dim() - 1)))
+    return weight, bias
+
+
+class FusedInferenceNet(nn.Module):
+    """Inference twin of a `CylindricalConvNet`: same input `(B, R, Lat, Lon)`, output `(B, D)`."""
+
+    def __init__(self, net: CylindricalConvNet, *, precision: str = 'fp32') -> None:
+        super().__init__()
+        if precision not in ('fp32', 'bf16'):
+            raise ValueError(f"precision must be 'fp32' or 'bf16' here, got {precision!r}")
+        if net.training:
+            raise ValueError('fuse_for_inference needs the network in eval mode (BatchNorm '
+                             'running statistics); call net.eval() first')
+        self.precision = precision
+        self.dtype = torch.bfloat16 if precision == 'bf16' else torch.float32
+        self.channels_last = precision == 'bf16'
+        self.grid = net.grid
+        self.descriptor_dim = net.descriptor_dim
+        self.input_transform = net.input_transform
+        weights_3d, biases_3d = [], []
+        for block in net.blocks_3d:
+            weight, bias = _fold(block.conv, block.norm)
+            if self.channels_last:
+                weight = weight.contiguous(memory_format=torch.channels_last_3d)
+            weights_3d.append(nn.Parameter(weight.to(self.dtype), requires_grad=False))
+            biases_3d.append(nn.Parameter(bias.to(self.dtype), requires_grad=False))
+        self.weights_3d = nn.ParameterList(weights_3d)
+        self.biases_3d = nn.ParameterList(biases_3d)
+        self.pad_3d = len(net.blocks_3d)  # each 3D layer reaches one cell either way
+        weights_2d, biases_2d, self.layout_2d = [], [], []
+        for block in net.blocks_2d:
+            weight, bias = _fold(block.conv, block.norm)
+            if self.channels_last:
+                weight = weight.contiguous(memory_format=torch.channels_last)
+            weights_2d.append(nn.Parameter(weight.to(self.dtype), requires_grad=False))
+            biases_2d.append(nn.Parameter(bias.to(self.dtype), requires_grad=False))
+            # (dilation, latitude padding (before, after), ReLU after)
+            self.layout_2d.append((tuple(block.conv.dilation), tuple(block.pad), block.relu))
+        self.weights_2d = nn.ParameterList(weights_2d)
+        self.biases_2d = nn.ParameterList(biases_2d)
+        self.pad_2d = (sum(pad[0] for _, pad, _ in self.layout_2d),
+                       sum(pad[1] for _, pad, _ in self.layout_2d))
+        self.latitude_head = None
+        if net.latitude_head is not None:  # float32 (tiny): (B, D * Lat) -> (B, D)
+            head = nn.Linear(net.latitude_head.in_features, net.latitude_head.out_features)
+            head.load_state_dict(net.latitude_head.state_dict())
+            self.latitude_head = head.to(net.latitude_head.weight.device).eval()
+            for parameter in self.latitude_head.parameters():
+                parameter.requires_grad_(False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 4 or tuple(x.shape[1:]) != self.grid:
+            raise ValueError(
+                f'x must have shape (B, {", ".join(map(str, self.grid))}) = (B, R, Lat, Lon), '
+                f'got {tuple(x.shape)}')
+        if self.input_transform == 'sqrt':
+            x = x.float().clamp_min(0.0).sqrt()
+        x = x.to(self.dtype).unsqueeze(1)  # (B, 1, R, Lat, Lon)
+        x = circular_pad_longitude(x, self.pad_3d, self.pad_3d)  # Lon + 2 * layers
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last_3d)
+        for weight, bias in zip(self.weights_3d, self.biases_3d):
+            x = F.relu_(F.conv3d(x, weight, bias, padding=(0, 1, 0)))  # Lon shrinks by 2
+        x = x.squeeze(2)  # (B, C, Lat, Lon)
+        x = circular_pad_longitude(x, *self.pad_2d)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        for (dilation, pad, relu), weight, bias in zip(self.layout_2d, self.weights_2d,
+                                                       self.biases_2d):
+            if pad[0] == pad[1]:
+                x = F.conv2d(x, weight, bias, dilation=dilation, padding=(pad[0], 0))
+            else:  # even kernel: zero latitude padding on one side more
+                x = F.conv2d(F.pad(x, (0, 0, *pad)), weight, bias, dilation=dilation)
+            if relu:
+                x = F.relu_(x)
+        x = x.float()  # (B, D, Lat, Lon)
+        if self.latitude_head is None:
+            x = x.amax(dim=(2, 3))
+        else:
+            x = self.latitude_head(x.amax(dim=3).flatten(1))
+        return F.normalize(x, dim=1)
+
+
+def fuse_for_inference(net: CylindricalConvNet, precision: str = 'auto') -> FusedInferenceNet:
+    """`FusedInferenceNet` of `net` (in eval mode) at `precision` ('auto' | 'fp32' | 'bf16')."""
+    device = next(net.parameters()).device
+    return FusedInferenceNet(net, precision=resolve_precision(precision, device.type)).to(device)
