@@ -1,7 +1,7 @@
-"""Pose from correspondences: weighted SVD (Kabsch), RANSAC and ICP refinement (open3d).
+"""Pose from correspondences: weighted SVD (Kabsch), RANSAC (open3d) and ICP refinement (scipy).
 
 All functions take and return numpy arrays; transforms are (4, 4) float64 ``T_target_source``.
-open3d is imported lazily so that the SVD path needs only numpy.
+open3d is imported lazily, by RANSAC only, so that the SVD and ICP path needs numpy and scipy.
 """
 from __future__ import annotations
 
@@ -204,6 +204,46 @@ def ransac_pose(
     return T, mask
 
 
+def _normals(points: np.ndarray, tree, *, radius_m: float, max_nn: int) -> np.ndarray:
+    """Unoriented unit normals (N, 3): the least-variance axis of each point's neighbourhood (up
+    to `max_nn` neighbours within `radius_m`, the point itself included; Open3D's hybrid search).
+    Points with fewer than 3 neighbours get a zero normal (they drop out of point-to-plane)."""
+    distance, index = tree.query(points, k=min(max_nn, len(points)), distance_upper_bound=radius_m)
+    distance, index = distance.reshape(len(points), -1), index.reshape(len(points), -1)
+    valid = np.isfinite(distance)  # (N, k)
+    safe = np.where(valid, index, 0)
+    neighbours = points[safe]  # (N, k, 3)
+    count = valid.sum(axis=1)  # (N,)
+    weight = valid[..., None].astype(np.float64)
+    mean = (neighbours * weight).sum(axis=1) / np.maximum(count, 1)[:, None]
+    centred = (neighbours - mean[:, None, :]) * weight
+    covariance = np.einsum('nki,nkj->nij', centred, centred)
+    _, vectors = np.linalg.eigh(covariance)  # ascending eigenvalues
+    normals = vectors[:, :, 0]
+    normals[count < 3] = 0.0
+    return normals
+
+
+def _point_to_plane_step(source: np.ndarray, target: np.ndarray,
+                         normals: np.ndarray) -> np.ndarray:
+    """Linearized point-to-plane update (4, 4) minimizing sum(((R p + t - q) . n)^2)."""
+    jacobian = np.hstack([np.cross(source, normals), normals])  # (C, 6)
+    residual = np.einsum('ij,ij->i', source - target, normals)  # (C,)
+    try:
+        x = np.linalg.solve(jacobian.T @ jacobian, -jacobian.T @ residual)
+    except np.linalg.LinAlgError:
+        return np.eye(4)
+    alpha, beta, gamma = x[:3]
+    ca, sa, cb, sb, cg, sg = (np.cos(alpha), np.sin(alpha), np.cos(beta), np.sin(beta),
+                              np.cos(gamma), np.sin(gamma))
+    update = np.eye(4)
+    update[:3, :3] = (np.array([[cg, -sg, 0.0], [sg, cg, 0.0], [0.0, 0.0, 1.0]])
+                      @ np.array([[cb, 0.0, sb], [0.0, 1.0, 0.0], [-sb, 0.0, cb]])
+                      @ np.array([[1.0, 0.0, 0.0], [0.0, ca, -sa], [0.0, sa, ca]]))
+    update[:3, 3] = x[3:]
+    return update
+
+
 def refine_icp(
     source_cloud: np.ndarray,
     target_cloud: np.ndarray,
@@ -212,15 +252,22 @@ def refine_icp(
     max_correspondence_distance: float,
     max_iterations: int = 30,
     point_to_plane: bool = False,
+    relative_fitness: float = 1e-6,
+    relative_rmse: float = 1e-6,
 ) -> tuple[np.ndarray, float, float]:
-    """ICP refinement of ``T_init`` (4, 4) on full clouds (N, 3) and (M, 3) via open3d.
+    """ICP refinement of ``T_init`` (4, 4) on full clouds (N, 3) and (M, 3).
 
-    Point-to-plane estimates target normals first (radius ``2 * max_correspondence_distance``,
-    30 neighbours). Returns ``(T, fitness, inlier_rmse)``: fitness = share of source points with
-    a target point within ``max_correspondence_distance`` (higher is better), inlier_rmse in
-    metres over those points (lower is better).
+    Open3D's `registration_icp` loop on a scipy k-d tree (so the node does not load Open3D, about
+    160 MB of resident memory, for the one stage that used it): correspondences are each source
+    point's nearest target point within ``max_correspondence_distance``; every iteration solves
+    the update from them (point-to-point Kabsch, or linearized point-to-plane with target
+    normals from radius ``2 * max_correspondence_distance``, 30 neighbours) and stops when
+    fitness and inlier RMSE change by less than ``relative_fitness`` / ``relative_rmse``.
+    Returns ``(T, fitness, inlier_rmse)``: fitness = share of source points with a target point
+    within ``max_correspondence_distance`` under T (higher is better), inlier_rmse in metres over
+    those points (lower is better). test_pose.py checks it against Open3D on the same input.
     """
-    import open3d as o3d
+    from scipy.spatial import cKDTree
 
     source_cloud = _check_cloud(source_cloud, 'source_cloud')
     target_cloud = _check_cloud(target_cloud, 'target_cloud')
@@ -228,25 +275,39 @@ def refine_icp(
     if T_init.shape != (4, 4) or not np.all(np.isfinite(T_init)):
         raise ValueError(f'T_init must be a finite (4, 4) matrix, got shape {T_init.shape}')
     _check_search(max_correspondence_distance, max_iterations)
-    reg = o3d.pipelines.registration
-    source_o3d = _to_o3d_cloud(source_cloud)
-    target_o3d = _to_o3d_cloud(target_cloud)
-    if point_to_plane:
-        target_o3d.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-            radius=2.0 * max_correspondence_distance, max_nn=30))
-        estimation = reg.TransformationEstimationPointToPlane()
-    else:
-        estimation = reg.TransformationEstimationPointToPoint(False)
-    result = reg.registration_icp(
-        source_o3d,
-        target_o3d,
-        max_correspondence_distance,
-        T_init,
-        estimation,
-        reg.ICPConvergenceCriteria(max_iteration=int(max_iterations)),
-    )
-    return (np.array(result.transformation, dtype=np.float64), float(result.fitness),
-            float(result.inlier_rmse))
+    tree = cKDTree(target_cloud)
+    normals = (_normals(target_cloud, tree, radius_m=2.0 * max_correspondence_distance, max_nn=30)
+               if point_to_plane else None)
+
+    def correspondences(moved: np.ndarray):
+        distance, index = tree.query(moved, distance_upper_bound=max_correspondence_distance)
+        inlier = np.isfinite(distance)
+        fitness_ = float(inlier.mean())
+        rmse = float(np.sqrt(np.mean(distance[inlier] ** 2))) if inlier.any() else 0.0
+        return inlier, index, fitness_, rmse
+
+    T = T_init.copy()
+    moved = source_cloud @ T[:3, :3].T + T[:3, 3]
+    inlier, index, fit, rmse = correspondences(moved)
+    for _ in range(int(max_iterations)):
+        if inlier.sum() < 3:
+            break
+        if point_to_plane:
+            update = _point_to_plane_step(moved[inlier], target_cloud[index[inlier]],
+                                          normals[index[inlier]])
+        else:
+            try:
+                update = weighted_svd(moved[inlier], target_cloud[index[inlier]])
+            except ValueError:  # degenerate (collinear) correspondences
+                break
+        T = update @ T
+        moved = moved @ update[:3, :3].T + update[:3, 3]
+        previous_fit, previous_rmse = fit, rmse
+        inlier, index, fit, rmse = correspondences(moved)
+        if (abs(previous_fit - fit) < relative_fitness
+                and abs(previous_rmse - rmse) < relative_rmse):
+            break
+    return T, fit, rmse
 
 
 def pose_from_config(

@@ -44,3 +44,17 @@ def test_make_method_names():
         make_method('teaser')
     with pytest.raises(ValueError, match='voxel_size_m'):
         FpfhRansac(voxel_size_m=0.0)
+
+
+def test_vrhcf_spec_overrides_stage_fields():
+    from vrhcf_core.eval.baselines import parse_vrhcf_spec
+
+    cfg = parse_vrhcf_spec('vrhcf:fast,keypoints.num_keypoints=1500,descriptor.precision=fp32',
+                           seed=4)
+    assert cfg.name == 'fast' and cfg.seed == 4
+    assert cfg.keypoints.num_keypoints == 1500 and cfg.descriptor.precision == 'fp32'
+    assert cfg.patches == parse_vrhcf_spec('vrhcf:fast').patches  # the rest is the preset
+    for bad in ('vrhcf:fast,keypoints.nope=3', 'vrhcf:fast,num_keypoints=3',
+                'vrhcf:fast,keypoints.num_keypoints', 'vrhcf:fast,descriptor.precision=fp8'):
+        with pytest.raises(ValueError, match='method'):
+            parse_vrhcf_spec(bad)

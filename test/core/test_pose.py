@@ -177,3 +177,29 @@ def test_icp_rejects_bad_input(rng):
         refine_icp(cloud, cloud, np.eye(3), max_correspondence_distance=0.1)
     with pytest.raises(ValueError, match='max_correspondence_distance'):
         refine_icp(cloud, cloud, np.eye(4), max_correspondence_distance=0.0)
+
+
+@pytest.mark.parametrize('point_to_plane', [False, True])
+def test_icp_agrees_with_open3d(rng, point_to_plane):
+    """refine_icp (scipy) follows Open3D's registration_icp loop: same pose, fitness and RMSE."""
+    o3d = pytest.importorskip('open3d')
+    reg = o3d.pipelines.registration
+    target = _three_planes(rng)
+    T_gt = random_transform(rng, max_angle_deg=180.0, max_translation_m=1.0)
+    source = apply_transform(_three_planes(rng), np.linalg.inv(T_gt))
+    T_init = random_transform(rng, max_angle_deg=3.0, max_translation_m=0.05) @ T_gt
+    T_est, fitness, rmse_m = refine_icp(source, target, T_init, max_correspondence_distance=0.15,
+                                        max_iterations=30, point_to_plane=point_to_plane)
+    source_o3d = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
+    target_o3d = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
+    if point_to_plane:
+        target_o3d.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.3, max_nn=30))
+        estimation = reg.TransformationEstimationPointToPlane()
+    else:
+        estimation = reg.TransformationEstimationPointToPoint(False)
+    expected = reg.registration_icp(source_o3d, target_o3d, 0.15, T_init, estimation,
+                                    reg.ICPConvergenceCriteria(max_iteration=30))
+    re_deg, te_m = registration_errors(T_est, np.asarray(expected.transformation))
+    assert re_deg < 0.05 and te_m < 1e-3
+    assert abs(fitness - expected.fitness) < 0.01
+    assert abs(rmse_m - expected.inlier_rmse) < 1e-3

@@ -28,8 +28,9 @@ def add_arguments(parser) -> None:
     parser.add_argument('--scan-overlap', type=float, nargs=2, default=DEFAULT_OVERLAP,
                         metavar=('MIN', 'MAX'), help='scans: overlap range of the crops')
     parser.add_argument('--method', action='append', default=None,
-                        help='vrhcf[:preset] | fpfh-ransac | fpfh-fgr | icp (repeatable; '
-                             'default vrhcf)')
+                        help='vrhcf[:preset][,stage.field=value ...] | fpfh-ransac | fpfh-fgr | '
+                             'icp (repeatable; default vrhcf), e.g. '
+                             'vrhcf:fast,keypoints.num_keypoints=1500')
     parser.add_argument('--device', default='auto')
     parser.add_argument('--weights', default=None)
     parser.add_argument('--voxel-size', type=float, default=0.05,

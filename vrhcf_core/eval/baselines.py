@@ -25,7 +25,7 @@ from vrhcf_core.scoring import (
     load_confidence_model,
 )
 
-__all__ = ['FpfhFgr', 'FpfhRansac', 'IcpFromIdentity', 'make_method']
+__all__ = ['FpfhFgr', 'FpfhRansac', 'IcpFromIdentity', 'make_method', 'parse_vrhcf_spec']
 
 
 def _to_o3d(points: np.ndarray):
@@ -195,15 +195,48 @@ def _confidence_model():
 BASELINES = {'fpfh-ransac': FpfhRansac, 'fpfh-fgr': FpfhFgr, 'icp': IcpFromIdentity}
 
 
+def parse_vrhcf_spec(spec: str, *, seed: int = 0):
+    """'vrhcf[:preset][,stage.field=value ...]' -> RegistrationConfig.
+
+    The overrides change one field of one stage each, e.g.
+    ``vrhcf:fast,keypoints.num_keypoints=1500`` (values parsed as Python literals, else kept as
+    strings), so a sweep is a list of method names that the reports keep apart.
+    """
+    import ast
+
+    from vrhcf_core.config import ConfigError, RegistrationConfig
+    from vrhcf_core.registrar import default_preset
+
+    head, *assignments = spec.split(',')
+    preset = head.split(':', 1)[1] if ':' in head else default_preset()
+    cfg = RegistrationConfig.preset(preset, seed=seed)
+    stages: dict[str, dict] = {}
+    for assignment in assignments:
+        key, sep, text = assignment.partition('=')
+        stage, dot, field_name = key.strip().partition('.')
+        if not sep or not dot or not hasattr(cfg, stage) or not hasattr(getattr(cfg, stage),
+                                                                        field_name):
+            raise ValueError(f'method {spec!r}: {assignment!r} is not stage.field=value for a '
+                             f'field of RegistrationConfig')
+        try:
+            value = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            value = text.strip()
+        stages.setdefault(stage, {})[field_name] = value
+    try:
+        return cfg.with_stage(**stages) if stages else cfg
+    except (ConfigError, TypeError) as exc:
+        raise ValueError(f'method {spec!r}: {exc}') from exc
+
+
 def make_method(spec: str, *, device: str = 'auto', weights=None, voxel_size_m: float = 0.05,
                 seed: int = 0, config=None):
-    """'vrhcf[:preset]' -> Registrar; 'fpfh-ransac' | 'fpfh-fgr' | 'icp' -> a baseline."""
+    """'vrhcf[:preset][,stage.field=value ...]' -> Registrar (`parse_vrhcf_spec`);
+    'fpfh-ransac' | 'fpfh-fgr' | 'icp' -> a baseline."""
     if spec.startswith('vrhcf'):
-        from vrhcf_core.config import RegistrationConfig
-        from vrhcf_core.registrar import Registrar, default_preset
+        from vrhcf_core.registrar import Registrar
 
-        preset = spec.split(':', 1)[1] if ':' in spec else default_preset()
-        cfg = config or RegistrationConfig.preset(preset, seed=seed)
+        cfg = config or parse_vrhcf_spec(spec, seed=seed)
         return Registrar(cfg, device=device, weights=weights)
     if spec not in BASELINES:
         raise ValueError(f'method: unknown {spec!r}; use vrhcf[:preset] or one of '
