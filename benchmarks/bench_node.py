@@ -11,6 +11,7 @@ reports:
 - the node's counters from /diagnostics: pairs, registered, dropped as stale (and their share of
   the pairs), quality rejects, the per-message feature cache (hit rate = pairs' clouds found
   described / all clouds the pairs needed);
+- the CPU the node and this publishing process used while streaming (cores busy on average);
 - the node's resident memory, sampled every 0.25 s: min / max, the fitted trend in MB per
   minute after the first 10 s, and the peak of the first and of the second half (a leak raises
   the later peaks; the RSS swings with every registration in flight); the same for the RSS less
@@ -37,6 +38,7 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(101, 20
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'test' / 'support'))
 RSS_PERIOD_S = 0.25
+FASTDDS_PROFILE = Path(__file__).resolve().parents[1] / 'config' / 'fastdds_large_data.xml'
 
 
 def rss_summary(samples: list[tuple[float, float]], *, settle_s: float = 10.0) -> dict:
@@ -68,12 +70,21 @@ def main() -> int:
     parser.add_argument('--preset', default='auto')
     parser.add_argument('--duration', type=float, default=60.0)
     parser.add_argument('--lidar', default='os64')
+    parser.add_argument('--fastdds-profile', default=str(FASTDDS_PROFILE),
+                        help="Fast DDS XML profile for the node and this publisher (default "
+                             "config/fastdds_large_data.xml: clouds over shared memory); '' = "
+                             "Fast DDS's default transports")
     parser.add_argument('--profile', action='store_true',
                         help="after the run, time the registrar's stages on these clouds "
                              '(in this process, torch on one thread like the node)')
     parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
                         help='node parameter (repeatable)')
     args = parser.parse_args()
+    for variable in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE'):
+        if args.fastdds_profile:  # before rclpy starts here, and inherited by the node
+            os.environ[variable] = args.fastdds_profile
+        else:
+            os.environ.pop(variable, None)
 
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import TransformStamped
@@ -119,6 +130,7 @@ def main() -> int:
     time.sleep(1.0)
     load_before = os.getloadavg()
     rss_before = proc.memory_info().rss / 2**20
+    cpu_before, own_before = proc.cpu_times(), os.times()
     start = time.monotonic()
     # per stream: publisher, frames, period (camera 15 Hz, LiDAR 10 Hz), next due time, sent
     streams = [[source_pub, cams, 1 / 15, start, 0], [target_pub, lids, 1 / 10, start, 0]]
@@ -140,6 +152,8 @@ def main() -> int:
             next_rss += RSS_PERIOD_S
         time.sleep(max(0.0, min(min(s[3] for s in streams), next_rss) - time.monotonic()))
     published_until = time.time()
+    cpu_after, own_after = proc.cpu_times(), os.times()
+    streamed_s = time.monotonic() - start
     time.sleep(8.0)
     rss_after = proc.memory_info().rss / 2**20  # 8 s after the input stopped
     load_after = os.getloadavg()
@@ -150,12 +164,20 @@ def main() -> int:
     values = {kv.key: kv.value for kv in diags[-1].status[0].values}
     pairs = int(values['pairs'])
     stale = int(values['pairs_dropped_stale'])
-    print(f"preset={values['preset']} params {' '.join(args.param) or '(defaults)'}; published "
+    print(f"preset={values['preset']} params {' '.join(args.param) or '(defaults)'}; transport "
+          f"{Path(args.fastdds_profile).name if args.fastdds_profile else 'Fast DDS default'}; "
+          f"published "
           f"camera {streams[0][4]} lidar {streams[1][4]} in {args.duration:.0f} s; received "
           f"{values['source_received']}/{values['target_received']}; pairs {pairs} registered "
           f"{values['pairs_registered']} accepted {values['pairs_accepted']} dropped_stale "
           f"{stale} ({stale / pairs if pairs else float('nan'):.0%} of the pairs) "
           f"quality_rejects {values['quality_rejected_total']}")
+    for status in diags[-1].status[1:]:  # the input streams: stamp -> callback delay
+        stream = {kv.key: kv.value for kv in status.values}
+        if 'Largest timestamp delay in window' in stream:
+            print(f"input {status.name}: stamp->callback delay latest "
+                  f"{_number(stream, 'Latest timestamp delay'):.3f} s, largest in window "
+                  f"{_number(stream, 'Largest timestamp delay in window'):.3f} s")
     hits, misses = _number(values, 'feature_cache_hits'), _number(values, 'feature_cache_misses')
     if hits + misses > 0:
         print(f'feature cache: {hits:.0f} hits / {hits + misses:.0f} clouds the described pairs '
@@ -163,7 +185,8 @@ def main() -> int:
               f"holds {values.get('feature_cache_entries', '?')} clouds, "
               f"{_number(values, 'feature_cache_mb'):.1f} MB; last describe "
               f"{_number(values, 'last_describe_s'):.2f} s, last pair half "
-              f"{_number(values, 'last_pair_s'):.2f} s")
+              f"{_number(values, 'last_pair_s'):.2f} s, last wait for the worker "
+              f"{_number(values, 'last_wait_s'):.2f} s")
     if len(latency):
         print(f'latency stamp->transform: n={len(latency)} p50 {np.percentile(latency, 50):.3f} '
               f's, p95 {np.percentile(latency, 95):.3f} s, min {latency.min():.3f}, max '
@@ -181,6 +204,10 @@ def main() -> int:
           f"{private['max']:.0f}, trend {private['trend_mb_per_min']:+.1f} MB/min")
     every_10_s = int(round(10.0 / RSS_PERIOD_S))
     print('rss trace (s: MiB):', ', '.join(f'{t:.0f}:{m:.0f}' for t, m in rss[::every_10_s]))
+    node_cpu = (cpu_after.user + cpu_after.system - cpu_before.user - cpu_before.system)
+    own_cpu = own_after.user + own_after.system - own_before.user - own_before.system
+    print(f'CPU while streaming (cores busy on average): node {node_cpu / streamed_s:.2f}, this '
+          f'publisher {own_cpu / streamed_s:.2f}, of {os.cpu_count()}')
     print(f'load average (1, 5, 15 min) before {load_before[0]:.2f} {load_before[1]:.2f} '
           f'{load_before[2]:.2f}, after {load_after[0]:.2f} {load_after[1]:.2f} '
           f'{load_after[2]:.2f}')

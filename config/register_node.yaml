@@ -19,11 +19,14 @@
     pair_queue_size: 10
     pair_reuse: false           # true: a cloud may pair again with later clouds of the other stream
 
-    # Registration: each cloud is described once (cached per message). With free cores,
-    # pipeline: true describes the newest pair while the previous one is matched and published,
-    # feature_threads: 2 describes a pair's two clouds at once (both raise the peak memory).
+    # Registration: each cloud is described once (cached per message). feature_threads: 2
+    # describes a pair's two clouds at once; pipeline: true also describes the newest pair while
+    # the previous one is matched (on 2 cores it slowed every stage: higher latency).
+    # max_keypoints caps the larger cloud's keypoints (0 = the preset's 3000): 1000 is the knee of
+    # RR against time (benchmarks/keypoint_budget.py; README, Speed).
+    max_keypoints: 1000
     pipeline: false
-    feature_threads: 1
+    feature_threads: 2
     feature_cache.max_clouds: 3 # described clouds kept per input
     feature_cache.max_mb: 128.0
 

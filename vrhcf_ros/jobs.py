@@ -28,6 +28,7 @@ class Job:
     reply: Optional[Reply] = None
     features: Optional[tuple[Any, Any]] = None  # (source, target) once described
     describe_s: float = 0.0  # spent describing them for this job
+    wait_s: float = float('nan')  # from the later cloud's arrival to the job's start
 
 
 @dataclass
@@ -68,6 +69,10 @@ class PairJobs:
         if job.pair is None or self.outputs.closed:
             return job
         started = time.monotonic()
+        arrived = [getattr(cloud, 'received_s', None) for cloud in (job.pair.source,
+                                                                     job.pair.target)]
+        if all(isinstance(value, float) for value in arrived):
+            job.wait_s = started - max(arrived)
         try:
             job.features = self.describer(job.pair)
         except InputError as error:
@@ -130,7 +135,7 @@ class PairJobs:
             return False, 'node is shutting down'
         if not outcome.accepted:
             with self.stats_lock:
-                self.stats.record(outcome, describe_s=job.describe_s)
+                self.stats.record(outcome, describe_s=job.describe_s, wait_s=job.wait_s)
             self.throttle.warn(f'quality.{outcome.reason}', f'result rejected by the quality '
                                f'gate ({outcome.text}); keeping the last good transform')
             return False, f'rejected by the quality gate: {outcome.text} ({outcome.summary})'
@@ -139,7 +144,7 @@ class PairJobs:
             return False, 'node is shutting down'
         latency_s = (self.now_ns() - source.stamp_ns) / NS_PER_S
         with self.stats_lock:
-            self.stats.record(outcome, describe_s=job.describe_s)
+            self.stats.record(outcome, describe_s=job.describe_s, wait_s=job.wait_s)
             self.stats.record_published(latency_s, time.monotonic())
         estimate, text = outcome.estimate, ''
         if estimate is not None:

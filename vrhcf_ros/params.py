@@ -84,6 +84,13 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
               "torch waits for its descheduled threads at every operation (benchmarks/"
               'bench_node.py on 2 shared cores: median latency 9.8 s with 2 threads, 2.8 s with '
               '1).', read_only=True, min_value=0, max_value=256),
+    ParamSpec('max_keypoints', 1000,
+              "Keypoint budget per cloud (the cap of the larger cloud; a depth camera's view "
+              "reaches the keypoint spacing first); 0 = the preset's (fast: 3000). 1000 is the "
+              'knee of RR against time (benchmarks/keypoint_budget.py, README Speed): held-out '
+              'real pairs RR 75.9 % at 0.54 s against 77.8 % at 0.68 s with 3000; a LiDAR cloud '
+              'is described in about a third of the time.', read_only=True, min_value=0,
+              max_value=100_000),
     ParamSpec('warmup', True,
               'Run one small registration at start so the first real pair is not slowed by '
               'lazy library initialisation.', read_only=True),
@@ -117,10 +124,10 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
               "true: describe the newest pair's clouds while the previous pair is matched and "
               'published (two worker threads; more throughput with free cores, more peak '
               'memory); false: one worker thread, one pair at a time.', read_only=True),
-    ParamSpec('feature_threads', 1,
-              "Threads describing a pair's two clouds: 2 = source and target at once (faster "
-              'with two free cores), 1 = one after the other. On 2 cores shared with other '
-              'work 1 gave the lower latency and ~100 MB less peak memory.', read_only=True,
+    ParamSpec('feature_threads', 2,
+              "Threads describing a pair's two clouds: 2 = source and target at once, 1 = one "
+              'after the other (less peak memory). benchmarks/bench_node.py on 2 cores with '
+              'max_keypoints 1000: latency p95 1.62 s with 2, 2.30 s with 1.', read_only=True,
               min_value=1, max_value=2),
     # The acceptance: these configure the library's AcceptanceConfig (Registrar.set_acceptance),
     # the one gate (vrhcf_core.scoring.judge); the node does not judge quality again.
@@ -375,9 +382,12 @@ def acceptance_config(values: Mapping[str, Any], base: AcceptanceConfig) -> Acce
 
 
 def registration_config(values: Mapping[str, Any], base: Any) -> Any:
-    """The RegistrationConfig ``base`` with seed, acceptance and per-sensor preprocessing from
-    ``values``."""
-    return replace(base, seed=int(values['seed']),
+    """The RegistrationConfig ``base`` with seed, keypoint budget, acceptance and per-sensor
+    preprocessing from ``values``."""
+    keypoints = base.keypoints
+    if int(values.get('max_keypoints', 0)) > 0:
+        keypoints = replace(keypoints, num_keypoints=int(values['max_keypoints']))
+    return replace(base, seed=int(values['seed']), keypoints=keypoints,
                    acceptance=acceptance_config(values, base.acceptance),
                    source_preprocess=preprocess_config(values, 'source', base.source_preprocess),
                    target_preprocess=preprocess_config(values, 'target', base.target_preprocess))

@@ -95,12 +95,17 @@ class RegistrationStats:
     feature_cache_mb: float = 0.0
     last_describe_s: float = math.nan  # the last cloud described
     last_pair_s: float = math.nan  # the pair half of the last registration
+    # from the arrival of the pair's later cloud to the start of its registration (the worker
+    # was busy with an earlier pair meanwhile)
+    last_wait_s: float = math.nan
 
-    def record(self, outcome: Any, *, describe_s: float = 0.0) -> None:
+    def record(self, outcome: Any, *, describe_s: float = 0.0, wait_s: float = math.nan) -> None:
         """Count one registration (an estimator Outcome); ``describe_s``: the time its clouds'
-        features took before it (0 when they came from the cache or were not split off)."""
+        features took before it (0 when they came from the cache or were not split off);
+        ``wait_s``: how long the pair waited for the worker."""
         result = outcome.result
         self.registered += 1
+        self.last_wait_s = wait_s
         self.last_registration_s = describe_s + outcome.duration_s
         self.last_pair_s = outcome.duration_s
         self.last_fitness = float(result.fitness)
@@ -153,7 +158,7 @@ def registration_status(name: str, snapshot: RegistrationStats, *,
         'feature_cache_misses': s.feature_cache_misses,
         'feature_cache_entries': s.feature_cache_entries,
         'feature_cache_mb': s.feature_cache_mb, 'last_describe_s': s.last_describe_s,
-        'last_pair_s': s.last_pair_s,
+        'last_pair_s': s.last_pair_s, 'last_wait_s': s.last_wait_s,
     }
     for prefix, counts in (('rejected', s.rejected), ('quality_rejected', s.quality_rejects),
                            ('incompatible_qos', s.incompatible_qos)):

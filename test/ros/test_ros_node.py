@@ -238,7 +238,8 @@ def test_parameters_map_and_validate(rng):
     parameters = {'preset': 'handcrafted', 'source.voxel_size_m': 0.02,
                   'source.max_range_m': 4.5, 'source.crop_min': [-3.0, -3.0, -1.0],
                   'source.crop_max': [3.0, 3.0, 2.0], 'target.voxel_size_m': 0.1,
-                  'target.min_range_m': 0.5, 'target.max_points': 5000, 'torch_threads': 1}
+                  'target.min_range_m': 0.5, 'target.max_points': 5000, 'torch_threads': 1,
+                  'max_keypoints': 1234}
     import torch
 
     threads_before = torch.get_num_threads()
@@ -262,6 +263,7 @@ def _check_parameters(captured, under_test, peer):
     assert config.target_preprocess.voxel_size_m == 0.1
     assert config.target_preprocess.min_range_m == 0.5
     assert config.target_preprocess.max_points == 5000
+    assert config.keypoints.num_keypoints == 1234
     assert config.target_preprocess.crop_min is None
     assert math.isinf(config.target_preprocess.max_range_m)
 
