@@ -11,7 +11,8 @@ reports:
 - the node's counters from /diagnostics: pairs, registered, dropped as stale (and their share of
   the pairs), quality rejects, the per-message feature cache (hit rate = pairs' clouds found
   described / all clouds the pairs needed);
-- the CPU the node and this publishing process used while streaming (cores busy on average);
+- the CPU the node and the sensor process (a child process publishing the clouds, as drivers do)
+  used while streaming (cores busy on average);
 - the node's resident memory, sampled every 0.25 s: min / max, the fitted trend in MB per
   minute after the first 10 s, and the peak of the first and of the second half (a leak raises
   the later peaks; the RSS swings with every registration in flight); the same for the RSS less
@@ -24,6 +25,7 @@ of the machine while it runs is printed (`os.getloadavg`): compare runs at simil
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 from pathlib import Path
 import random
@@ -89,25 +91,8 @@ def main() -> int:
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import TransformStamped
     import psutil
-    from ros_support import (
-        BEST_EFFORT,
-        LATCHED,
-        Peer,
-        camera_msg,
-        lidar_msg,
-        offset_stamp,
-        ros_env,
-    )
-    from sensor_msgs.msg import PointCloud2
+    from ros_support import LATCHED, Peer, ros_env
 
-    from vrhcf_core.sim import Rig, SpinningLidar, make_scene, rig_sequence
-
-    rig = Rig(lidar=SpinningLidar.preset(args.lidar))
-    frames = list(rig_sequence(make_scene(1), duration_s=1.0, rig=rig, seed=1))
-    cams = [camera_msg(f.data, 'camera_depth_optical_frame', offset_stamp(0, 1.0))
-            for f in frames if f.sensor == 'camera'][:6]
-    lids = [lidar_msg(f.data, 'lidar', offset_stamp(0, 1.0))
-            for f in frames if f.sensor == 'lidar'][:4]
     node_params = [f'preset:={args.preset}', 'device:=cpu', *args.param]
     command = [sys.executable, '-m', 'vrhcf_ros.register_node', '--ros-args']
     for param in node_params:
@@ -120,40 +105,34 @@ def main() -> int:
     peer = Peer('latency_probe')
     transforms = peer.collect(TransformStamped, '/vrhcf_register/transform', LATCHED)
     diags = peer.collect(DiagnosticArray, '/diagnostics')
-    source_pub = peer.publisher(PointCloud2, 'source/points', BEST_EFFORT)
-    target_pub = peer.publisher(PointCloud2, 'target/points', BEST_EFFORT)
     if not peer.wait_for(lambda: any('warmed up' in line for line in lines), 90):
         print(''.join(lines), file=sys.stderr)
         return 1
-    peer.wait_for_subscribers(source_pub)
-    peer.wait_for_subscribers(target_pub)
-    time.sleep(1.0)
+    # The sensors publish from their own process, as drivers do: publishing 5 MB clouds here
+    # would hold this process's GIL and delay the arrival times it records.
+    context = multiprocessing.get_context('spawn')
+    channel = context.Queue()
+    sensors = context.Process(target=publish_streams, args=(args.lidar, args.duration, channel))
+    sensors.start()
+    if channel.get(timeout=120) != 'streaming':
+        return 1
+    sensor_proc = psutil.Process(sensors.pid)
     load_before = os.getloadavg()
     rss_before = proc.memory_info().rss / 2**20
-    cpu_before, own_before = proc.cpu_times(), os.times()
+    cpu_before, own_before = proc.cpu_times(), sensor_proc.cpu_times()
     start = time.monotonic()
-    # per stream: publisher, frames, period (camera 15 Hz, LiDAR 10 Hz), next due time, sent
-    streams = [[source_pub, cams, 1 / 15, start, 0], [target_pub, lids, 1 / 10, start, 0]]
     next_rss = start
     rss, anon = [], []  # (s, MiB): resident, and resident less file-backed pages
     while time.monotonic() - start < args.duration:
-        now = time.monotonic()
-        for stream in streams:
-            pub, frames, period, due, sent = stream
-            if now >= due:
-                msg = frames[sent % len(frames)]
-                msg.header.stamp = peer.node.get_clock().now().to_msg()
-                pub.publish(msg)
-                stream[3:] = [due + period, sent + 1]
-        if now >= next_rss:
-            memory = proc.memory_info()
-            rss.append((now - start, memory.rss / 2**20))
-            anon.append((now - start, (memory.rss - memory.shared) / 2**20))
-            next_rss += RSS_PERIOD_S
-        time.sleep(max(0.0, min(min(s[3] for s in streams), next_rss) - time.monotonic()))
-    published_until = time.time()
-    cpu_after, own_after = proc.cpu_times(), os.times()
+        memory = proc.memory_info()
+        rss.append((time.monotonic() - start, memory.rss / 2**20))
+        anon.append((time.monotonic() - start, (memory.rss - memory.shared) / 2**20))
+        next_rss += RSS_PERIOD_S
+        time.sleep(max(0.0, next_rss - time.monotonic()))
+    cpu_after, own_after = proc.cpu_times(), sensor_proc.cpu_times()
     streamed_s = time.monotonic() - start
+    sent, published_until = channel.get(timeout=60)
+    sensors.join(10)
     time.sleep(8.0)
     rss_after = proc.memory_info().rss / 2**20  # 8 s after the input stopped
     load_after = os.getloadavg()
@@ -167,7 +146,7 @@ def main() -> int:
     print(f"preset={values['preset']} params {' '.join(args.param) or '(defaults)'}; transport "
           f"{Path(args.fastdds_profile).name if args.fastdds_profile else 'Fast DDS default'}; "
           f"published "
-          f"camera {streams[0][4]} lidar {streams[1][4]} in {args.duration:.0f} s; received "
+          f"camera {sent[0]} lidar {sent[1]} in {args.duration:.0f} s; received "
           f"{values['source_received']}/{values['target_received']}; pairs {pairs} registered "
           f"{values['pairs_registered']} accepted {values['pairs_accepted']} dropped_stale "
           f"{stale} ({stale / pairs if pairs else float('nan'):.0%} of the pairs) "
@@ -190,7 +169,9 @@ def main() -> int:
     if len(latency):
         print(f'latency stamp->transform: n={len(latency)} p50 {np.percentile(latency, 50):.3f} '
               f's, p95 {np.percentile(latency, 95):.3f} s, min {latency.min():.3f}, max '
-              f'{latency.max():.3f}; last registration {values["last_registration_s"]} s')
+              f'{latency.max():.3f}; last registration {values["last_registration_s"]} s; the '
+              f"node's own stamp->publish latency of its last transform "
+              f"{_number(values, 'last_latency_s'):.3f} s")
     else:
         print('latency stamp->transform: no transform received')
     summary = rss_summary(rss)
@@ -206,8 +187,8 @@ def main() -> int:
     print('rss trace (s: MiB):', ', '.join(f'{t:.0f}:{m:.0f}' for t, m in rss[::every_10_s]))
     node_cpu = (cpu_after.user + cpu_after.system - cpu_before.user - cpu_before.system)
     own_cpu = own_after.user + own_after.system - own_before.user - own_before.system
-    print(f'CPU while streaming (cores busy on average): node {node_cpu / streamed_s:.2f}, this '
-          f'publisher {own_cpu / streamed_s:.2f}, of {os.cpu_count()}')
+    print(f'CPU while streaming (cores busy on average): node {node_cpu / streamed_s:.2f}, the '
+          f'sensor process {own_cpu / streamed_s:.2f}, of {os.cpu_count()}')
     print(f'load average (1, 5, 15 min) before {load_before[0]:.2f} {load_before[1]:.2f} '
           f'{load_before[2]:.2f}, after {load_after[0]:.2f} {load_after[1]:.2f} '
           f'{load_after[2]:.2f}')
@@ -215,8 +196,58 @@ def main() -> int:
     print('exit', node.wait(10))
     peer.close()
     if args.profile:
+        cams, lids = stream_messages(args.lidar)
         profile(args.preset, cams, lids)
     return 0
+
+
+def stream_messages(lidar: str) -> tuple[list, list]:
+    """The simulated rig's clouds: 6 camera and 4 LiDAR PointCloud2 messages, cycled."""
+    from ros_support import camera_msg, lidar_msg, offset_stamp
+
+    from vrhcf_core.sim import Rig, SpinningLidar, make_scene, rig_sequence
+
+    rig = Rig(lidar=SpinningLidar.preset(lidar))
+    frames = list(rig_sequence(make_scene(1), duration_s=1.0, rig=rig, seed=1))
+    cams = [camera_msg(f.data, 'camera_depth_optical_frame', offset_stamp(0, 1.0))
+            for f in frames if f.sensor == 'camera'][:6]
+    lids = [lidar_msg(f.data, 'lidar', offset_stamp(0, 1.0))
+            for f in frames if f.sensor == 'lidar'][:4]
+    return cams, lids
+
+
+def publish_streams(lidar: str, duration_s: float, channel) -> None:
+    """The sensor process: camera at 15 Hz and LiDAR at 10 Hz, best effort, stamped at send.
+
+    Puts 'streaming' on ``channel`` when the node subscribes, then ((camera, lidar) sent, the
+    wall time publishing ended) after ``duration_s``."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'test' / 'support'))
+    from ros_support import BEST_EFFORT, Peer
+    from sensor_msgs.msg import PointCloud2
+
+    cams, lids = stream_messages(lidar)
+    peer = Peer('sensors')
+    source_pub = peer.publisher(PointCloud2, 'source/points', BEST_EFFORT)
+    target_pub = peer.publisher(PointCloud2, 'target/points', BEST_EFFORT)
+    peer.wait_for_subscribers(source_pub)
+    peer.wait_for_subscribers(target_pub)
+    time.sleep(1.0)
+    channel.put('streaming')
+    start = time.monotonic()
+    # per stream: publisher, frames, period (camera 15 Hz, LiDAR 10 Hz), next due time, sent
+    streams = [[source_pub, cams, 1 / 15, start, 0], [target_pub, lids, 1 / 10, start, 0]]
+    while time.monotonic() - start < duration_s:
+        now = time.monotonic()
+        for stream in streams:
+            pub, frames, period, due, sent = stream
+            if now >= due:
+                msg = frames[sent % len(frames)]
+                msg.header.stamp = peer.node.get_clock().now().to_msg()
+                pub.publish(msg)
+                stream[3:] = [due + period, sent + 1]
+        time.sleep(max(0.0, min(s[3] for s in streams) - time.monotonic()))
+    channel.put(((streams[0][4], streams[1][4]), time.time()))
+    peer.close()
 
 
 def profile(preset: str, cams: list, lids: list, *, repeats: int = 3) -> None:
