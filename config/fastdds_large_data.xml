@@ -9,7 +9,7 @@
   with this profile (a 64 MB segment per participant, messages up to 16 MB).
 
   Use it for every process of the rig (the drivers publish into their own segment):
-      export FASTRTPS_DEFAULT_PROFILES_FILE=$(ros2 pkg prefix vrhcf)/share/vrhcf/config/fastdds_large_data.xml
+      export FASTRTPS_DEFAULT_PROFILES_FILE=$(ros2 pkg prefix vrhcf_ros)/share/vrhcf_ros/config/fastdds_large_data.xml
   (the repository copy is config/fastdds_large_data.xml). benchmarks/bench_node.py uses it by
   default (`--fastdds-profile ''` measures the default transports).
 -->
