@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/bench_network.py                  # all candidates, 2 threads
     .venv/bin/python benchmarks/bench_network.py --only config-fast fast-p --paper-patches 0
     .venv/bin/python benchmarks/bench_network.py --threads 1     # robust on a busy machine
+    .venv/bin/python benchmarks/bench_network.py --threads 1 --inference  # shipped net vs twins
 
 Prints one row per configuration: grid (R, Lat, Lon), channels, parameters, multiply-adds per
 patch and milliseconds per patch of an eager forward pass in eval mode under
@@ -103,6 +104,38 @@ def describe(name: str, model: CylindricalConvNet, timing: dict[str, float]) -> 
             f'{timing["wall_min"]:9.3f} {timing["wall_median"]:7.3f} {timing["cpu_min"]:7.3f}')
 
 
+def time_inference(args) -> int:
+    """ms per patch of the shipped fast network and its inference twins, and how far the twins'
+    descriptors are from the training network's (minimum cosine) on random sparse grids."""
+    import torch.nn.functional as F
+
+    from vrhcf_core import RegistrationConfig
+    from vrhcf_core.inference import bf16_supported, fuse_for_inference
+    from vrhcf_core.network import network_for
+    from vrhcf_core.weights import load_weights, shipped_weights_path
+
+    config = RegistrationConfig.preset('fast')
+    net = network_for(config)
+    load_weights(net, shipped_weights_path('fast'))
+    net.eval()
+    models = {'training net (fp32)': net, 'twin fp32': fuse_for_inference(net, 'fp32')}
+    if bf16_supported():
+        models['twin bf16'] = fuse_for_inference(net, 'bf16')
+    timings = time_models(list(models.values()), num_patches=args.patches,
+                          batch_size=args.batch, repeats=args.repeats)
+    grids = torch.rand(512, *net.grid) ** 3
+    with torch.inference_mode():
+        reference = net(grids)
+        print(f'torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch},'
+              f' {args.patches} patches x {args.repeats} repeats; ms per patch')
+        for (name, model), timing in zip(models.items(), timings):
+            cosine = F.cosine_similarity(model(grids), reference).min().item()
+            print(f'{name:22s} wall min {timing["wall_min"]:.3f}  median '
+                  f'{timing["wall_median"]:.3f}  cpu min {timing["cpu_min"]:.3f}  '
+                  f'min cosine to the training net {cosine:.6f}')
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--threads', type=int, default=2, help='torch intra-op threads')
@@ -110,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--batch', type=int, default=256, help='patches per forward call')
     parser.add_argument('--repeats', type=int, default=5, help='timed passes after one warm-up')
     parser.add_argument('--only', nargs='*', default=None, help='candidate names to run')
+    parser.add_argument('--inference', action='store_true',
+                        help="the fast preset's shipped network against its inference twins "
+                             '(vrhcf_core/inference.py: fp32 and bf16), then exit')
     parser.add_argument('--paper-patches', type=int, default=16,
                         help='patches for the slow paper-size net in batches of 8 (0: skip it)')
     args = parser.parse_args(argv)
@@ -121,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f'unknown candidates {unknown}; known: {sorted(CANDIDATES)}')
 
+    if args.inference:
+        return time_inference(args)
     print(f'torch {torch.__version__}, {torch.get_num_threads()} threads, '
           f'batch {args.batch}, {args.patches} patches x {args.repeats} repeats; ms per patch')
     print(f'{"name":12s} {"R,Lat,Lon":10s} {"channels 3d | 2d -> D":40s} '
