@@ -5,8 +5,9 @@
   Fast DDS's default shared-memory segment is 512 KB: a depth camera's 640 x 480 cloud (~5 MB)
   or a 128k-point LiDAR scan (~3 MB) does not fit and goes over UDP loopback in fragments, where
   best-effort readers lose most of them. Measured on the development machine, one 5 MB cloud at
-  15 Hz from one process to another: 6 of 137 received with the default transports, 136 of 136
-  with this profile (a 64 MB segment per participant, messages up to 16 MB).
+  15 Hz from one process to another: 6 of 137 received with the default transports, 134 of 134
+  with this profile (a 16 MB segment per participant, messages up to 8 MB; a 64 MB segment
+  delivered as well and cost the node ~70 MB more resident memory).
 
   Use it for every process of the rig (the drivers publish into their own segment):
       export FASTRTPS_DEFAULT_PROFILES_FILE=$(ros2 pkg prefix vrhcf_ros)/share/vrhcf_ros/config/fastdds_large_data.xml
@@ -18,8 +19,8 @@
     <transport_descriptor>
       <transport_id>shm_large_data</transport_id>
       <type>SHM</type>
-      <segment_size>67108864</segment_size>
-      <maxMessageSize>16777216</maxMessageSize>
+      <segment_size>16777216</segment_size>
+      <maxMessageSize>8388608</maxMessageSize>
     </transport_descriptor>
   </transport_descriptors>
   <participant profile_name="vrhcf_large_data" is_default_profile="true">
