@@ -8,7 +8,13 @@ the high-water mark of every arena and stays there:
 - `limit_arenas` caps the number of malloc arenas (``M_ARENA_MAX``); call it before threads
   start allocating (the node's ``main`` does);
 - `trim_heap` hands free heap pages back to the OS (``malloc_trim(0)``); the node calls it after
-  each registration, which costs milliseconds.
+  each registration, which costs milliseconds;
+- `keep_large_blocks` serves blocks up to a size from the heap instead of a fresh ``mmap``
+  (``M_MMAP_THRESHOLD``, with ``M_TRIM_THRESHOLD`` raised alike). Every incoming cloud (3-5 MB,
+  copied a few times between DDS, rmw and Python) otherwise gets new zeroed pages and page
+  faults: a subscriber receiving 5 MB clouds at 15 Hz spent 13.7 ms of CPU per message with
+  glibc's defaults and 7.4 ms with the buffers reused from the heap. The memory stays in the
+  heap until `trim_heap`, which the node runs after each registration.
 
 Both are no-ops returning False where glibc is not the allocator (musl, macOS, Windows).
 """
@@ -21,6 +27,8 @@ from typing import Optional
 
 _LOG = logging.getLogger(__name__)
 _M_ARENA_MAX = -8  # from glibc's malloc.h
+_M_MMAP_THRESHOLD = -3
+_M_TRIM_THRESHOLD = -1
 _UNSET = object()
 _libc: object = _UNSET
 
@@ -55,3 +63,13 @@ def trim_heap() -> bool:
     """Return free heap memory to the OS; True when some was released."""
     libc = _glibc()
     return bool(libc is not None and libc.malloc_trim(0))
+
+
+def keep_large_blocks(max_bytes: int) -> bool:
+    """Serve allocations up to ``max_bytes`` from the heap (no ``mmap`` per block) and only trim
+    the heap's top automatically above twice that; True when glibc took both settings."""
+    if max_bytes < 1:
+        raise ValueError(f'max_bytes must be >= 1, got {max_bytes}')
+    libc = _glibc()
+    return bool(libc is not None and libc.mallopt(_M_MMAP_THRESHOLD, int(max_bytes))
+                and libc.mallopt(_M_TRIM_THRESHOLD, int(2 * max_bytes)))

@@ -60,7 +60,7 @@ from vrhcf_ros.inputs import (
 )
 from vrhcf_ros.jobs import Job, PairJobs
 from vrhcf_ros.lifecycle import CalibrationLifecycle
-from vrhcf_ros.memory import limit_arenas
+from vrhcf_ros.memory import keep_large_blocks, limit_arenas
 from vrhcf_ros.outputs import Outputs, TfBroadcaster, TFMessage
 from vrhcf_ros.pairing import ApproximateTimePairer, Pair
 from vrhcf_ros.publication import Publication
@@ -87,6 +87,7 @@ __all__ = ['NODE_NAME', 'RegisterNode', 'StartupError', 'main']
 
 NODE_NAME = 'vrhcf_register'
 MALLOC_ARENAS = 2  # vrhcf_ros.memory
+HEAP_BLOCKS_UP_TO = 32 << 20  # clouds of up to 32 MB reuse heap memory (vrhcf_ros.memory)
 SOURCE, TARGET = 'source', 'target'
 
 
@@ -452,6 +453,7 @@ def main(args: Optional[list[str]] = None, *,
     # mark (benchmarks/bench_node.py: RSS 510 -> 1600 MB in 60 s with both pipeline stages
     # busy; +21 MB/min with 2 arenas and a trim after each job).
     limit_arenas(MALLOC_ARENAS)
+    keep_large_blocks(HEAP_BLOCKS_UP_TO)
     return spin.run(lambda: RegisterNode(registrar_factory=registrar_factory), name=NODE_NAME,
                     args=args, startup_errors=(StartupError,))
 

@@ -136,3 +136,9 @@ def test_trim_heap_returns_freed_fragmented_memory():
 def test_limit_arenas_validates_its_argument():
     with pytest.raises(ValueError, match='count'):
         memory.limit_arenas(0)
+
+
+def test_keep_large_blocks_validates_and_sets():
+    with pytest.raises(ValueError, match='max_bytes'):
+        memory.keep_large_blocks(0)
+    assert memory.keep_large_blocks(32 << 20) is memory.available()
