@@ -81,27 +81,12 @@ class FusedInferenceNet(nn.Module):
         self.grid = net.grid
         self.descriptor_dim = net.descriptor_dim
         self.input_transform = net.input_transform
-        weights_3d, biases_3d = [], []
-        for block in net.blocks_3d:
-            weight, bias = _fold(block.conv, block.norm)
-            if self.channels_last:
-                weight = weight.contiguous(memory_format=torch.channels_last_3d)
-            weights_3d.append(nn.Parameter(weight.to(self.dtype), requires_grad=False))
-            biases_3d.append(nn.Parameter(bias.to(self.dtype), requires_grad=False))
-        self.weights_3d = nn.ParameterList(weights_3d)
-        self.biases_3d = nn.ParameterList(biases_3d)
+        self.weights_3d, self.biases_3d = self._folded(net.blocks_3d, torch.channels_last_3d)
         self.pad_3d = len(net.blocks_3d)  # each 3D layer reaches one cell either way
-        weights_2d, biases_2d, self.layout_2d = [], [], []
-        for block in net.blocks_2d:
-            weight, bias = _fold(block.conv, block.norm)
-            if self.channels_last:
-                weight = weight.contiguous(memory_format=torch.channels_last)
-            weights_2d.append(nn.Parameter(weight.to(self.dtype), requires_grad=False))
-            biases_2d.append(nn.Parameter(bias.to(self.dtype), requires_grad=False))
-            # (dilation, latitude padding (before, after), ReLU after)
-            self.layout_2d.append((tuple(block.conv.dilation), tuple(block.pad), block.relu))
-        self.weights_2d = nn.ParameterList(weights_2d)
-        self.biases_2d = nn.ParameterList(biases_2d)
+        self.weights_2d, self.biases_2d = self._folded(net.blocks_2d, torch.channels_last)
+        # per 2D layer: (dilation, latitude padding (before, after), ReLU after)
+        self.layout_2d = [(tuple(block.conv.dilation), tuple(block.pad), block.relu)
+                          for block in net.blocks_2d]
         self.pad_2d = (sum(pad[0] for _, pad, _ in self.layout_2d),
                        sum(pad[1] for _, pad, _ in self.layout_2d))
         self.latitude_head = None
@@ -111,6 +96,19 @@ class FusedInferenceNet(nn.Module):
             self.latitude_head = head.to(net.latitude_head.weight.device).eval()
             for parameter in self.latitude_head.parameters():
                 parameter.requires_grad_(False)
+
+    def _folded(self, blocks: nn.ModuleList,
+                memory_format: torch.memory_format) -> tuple[nn.ParameterList, nn.ParameterList]:
+        """Frozen (weights, biases) of conv + BatchNorm blocks folded into single convolutions,
+        in this twin's dtype (and channels-last layout for bf16)."""
+        weights, biases = [], []
+        for block in blocks:
+            weight, bias = _fold(block.conv, block.norm)
+            if self.channels_last:
+                weight = weight.contiguous(memory_format=memory_format)
+            weights.append(nn.Parameter(weight.to(self.dtype), requires_grad=False))
+            biases.append(nn.Parameter(bias.to(self.dtype), requires_grad=False))
+        return nn.ParameterList(weights), nn.ParameterList(biases)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 4 or tuple(x.shape[1:]) != self.grid:
