@@ -30,11 +30,13 @@ from .pointcloud2 import (
     CloudLayout,
     PointCloud2Error,
     PointFieldLayout,
+    layout_to_xyz,
     pack_rgb,
     pointcloud2_to_array,
     pointcloud2_to_xyz,
     read_layout,
     unpack_rgb,
+    xyz_layout,
     xyz_to_pointcloud2,
 )
 from .rosbags_msgs import (
@@ -65,6 +67,7 @@ __all__ = [
     'format_value',
     'INFINITE_DURATION',
     'INLIER_ID',
+    'layout_to_xyz',
     'level_to_byte',
     'make_diagnostic_array',
     'make_diagnostic_status',
@@ -97,5 +100,6 @@ __all__ = [
     'validate_rigid',
     'WARN',
     'xyz_columns',
+    'xyz_layout',
     'xyz_to_pointcloud2',
 ]

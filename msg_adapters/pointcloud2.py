@@ -283,6 +283,28 @@ def _finite_rows(xyz: np.ndarray) -> np.ndarray:
     return np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
 
 
+def xyz_layout(msg: Any) -> CloudLayout:
+    """Validate a PointCloud2 for reading x, y and z without decoding a point.
+
+    Checks exactly what `pointcloud2_to_xyz` checks (the layout, and x, y, z FLOAT32 or FLOAT64
+    with count 1) and raises the same PointCloud2Error; `layout_to_xyz` decodes the result
+    later, so a receiver can validate every message at once and pay for decoding only the ones
+    it uses. The layout holds a view of the message's data, not a copy.
+    """
+    layout = read_layout(msg)
+    _xyz_fields(layout)
+    return layout
+
+
+def layout_to_xyz(layout: CloudLayout, *, skip_nans: bool = True) -> np.ndarray:
+    """The points of a layout from `xyz_layout` as `pointcloud2_to_xyz` returns them."""
+    xyz = _read_xyz(layout)  # (H * W, 3)
+    if not skip_nans:
+        return xyz
+    finite = _finite_rows(xyz)  # (H * W,)
+    return xyz if finite.all() else np.compress(finite, xyz, axis=0)
+
+
 def pointcloud2_to_xyz(msg: Any, *, skip_nans: bool = True) -> np.ndarray:
     """Return the points of a PointCloud2 as an (N, 3) float32 array.
 
@@ -295,11 +317,7 @@ def pointcloud2_to_xyz(msg: Any, *, skip_nans: bool = True) -> np.ndarray:
     x, y and z must be FLOAT32 or FLOAT64 with count 1; any other layout problem raises
     PointCloud2Error. The message is never modified.
     """
-    xyz = _read_xyz(read_layout(msg))  # (H * W, 3)
-    if not skip_nans:
-        return xyz
-    finite = _finite_rows(xyz)  # (H * W,)
-    return xyz if finite.all() else np.compress(finite, xyz, axis=0)
+    return layout_to_xyz(xyz_layout(msg), skip_nans=skip_nans)
 
 
 def pointcloud2_to_array(msg: Any, fields: Sequence[str] | str | None = None, *,

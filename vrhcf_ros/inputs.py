@@ -1,21 +1,30 @@
 """Input side of the register node: validation of one PointCloud2 and per-stream bookkeeping.
 
 `validate_cloud` turns a message into a `Cloud` or raises `InputRejected` with a reason key (the
-key diagnostics count under ``rejected.<side>.<reason>``). `StreamMonitor` keeps what the
-per-stream frequency and timestamp checks of /diagnostics need (vrhcf_ros.status builds them):
-arrival times, the delay of each header stamp behind the node clock, sequence-number gaps.
-No rclpy here: the node passes clock readings in, so both are tested without ROS.
+key diagnostics count under ``rejected.<side>.<reason>``); the cloud's points are decoded only when
+it is registered, which may reject it then (``too_few_points`` finite points). `StreamMonitor`
+keeps what the per-stream frequency and timestamp checks of /diagnostics need (vrhcf_ros.status
+builds them): arrival times, the delay of each header stamp behind the node clock, sequence-number
+gaps. No rclpy here: the node passes clock readings in, so both are tested without ROS.
 """
 from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
 import math
+import threading
 from typing import Any, Mapping, Optional
 
 import numpy as np
 
-from msg_adapters import NS_PER_S, PointCloud2Error, pointcloud2_to_xyz, stamp_to_nanoseconds
+from msg_adapters import (
+    NS_PER_S,
+    CloudLayout,
+    PointCloud2Error,
+    layout_to_xyz,
+    stamp_to_nanoseconds,
+    xyz_layout,
+)
 
 REJECT_REASONS = ('empty_frame_id', 'zero_stamp', 'future_stamp', 'too_large', 'malformed',
                   'too_few_points')
@@ -30,15 +39,57 @@ class InputRejected(ValueError):
         self.detail = detail
 
 
-@dataclass(frozen=True)
 class Cloud:
-    """A validated input cloud."""
+    """An input cloud whose header and layout passed `validate_cloud`.
 
-    xyz: np.ndarray  # (N, 3) float32, finite
-    frame_id: str
-    stamp: Any  # builtin_interfaces/Time of the header
-    stamp_ns: int
-    received_s: float  # time.monotonic() at arrival
+    Its points are decoded on first use of `xyz`, in the thread that uses them: a node fed at
+    sensor rates receives far more clouds than it registers, and decoding one (a strided copy
+    and the finite filter) costs more CPU than receiving it. Decoding happens once (thread
+    safe); when fewer than ``min_points`` points are finite, `xyz` raises
+    InputRejected('too_few_points') every time it is read.
+    """
+
+    __slots__ = ('frame_id', 'stamp', 'stamp_ns', 'received_s', '_xyz', '_layout', '_min_points',
+                 '_error', '_lock')
+
+    def __init__(self, xyz: Optional[np.ndarray] = None, *, frame_id: str, stamp: Any,
+                 stamp_ns: int, received_s: float, layout: Optional[CloudLayout] = None,
+                 min_points: int = 0) -> None:
+        """``xyz`` (N, 3) float32 finite points, or ``layout`` (msg_adapters.xyz_layout) to
+        decode them from."""
+        if (xyz is None) == (layout is None):
+            raise ValueError('Cloud needs exactly one of xyz and layout')
+        self.frame_id = frame_id
+        self.stamp = stamp  # builtin_interfaces/Time of the header
+        self.stamp_ns = int(stamp_ns)
+        self.received_s = received_s  # time.monotonic() at arrival
+        self._xyz = xyz
+        self._layout = layout
+        self._min_points = int(min_points)
+        self._error: Optional[InputRejected] = None
+        self._lock = threading.Lock()
+
+    @property
+    def decoded(self) -> bool:
+        """True once the points are decoded (or found unusable)."""
+        return self._layout is None
+
+    @property
+    def xyz(self) -> np.ndarray:
+        """(N, 3) float32, finite; raises InputRejected when the cloud has too few of them."""
+        with self._lock:
+            if self._layout is not None:
+                xyz = layout_to_xyz(self._layout)
+                self._layout = None  # releases the message's buffer
+                if len(xyz) < self._min_points:
+                    self._error = InputRejected(
+                        'too_few_points', f'{len(xyz)} finite points < min_input_points '
+                        f'{self._min_points}')
+                else:
+                    self._xyz = xyz
+            if self._error is not None:
+                raise self._error
+            return self._xyz
 
 
 @dataclass(frozen=True)
@@ -60,7 +111,10 @@ def validate_cloud(msg: Any, limits: InputLimits, *, now_ns: int, received_s: fl
     """The usable cloud in ``msg``; raises InputRejected naming what is wrong.
 
     ``now_ns`` is the node clock; 0 (use_sim_time before /clock arrives) skips the future check.
-    The size claimed by the header is checked before any decoding.
+    Everything but the points themselves is checked here: the header, the size it claims
+    (before anything else is read), the layout (msg_adapters.xyz_layout) and that the claimed
+    size reaches ``min_points``. The points are decoded when the cloud is used (`Cloud.xyz`),
+    which checks how many of them are finite.
     """
     frame_id = msg.header.frame_id
     if not frame_id:
@@ -78,14 +132,14 @@ def validate_cloud(msg: Any, limits: InputLimits, *, now_ns: int, received_s: fl
         raise InputRejected('too_large', f'{msg.width} x {msg.height} = {count} points > '
                             f'max_input_points {limits.max_points}')
     try:
-        xyz = pointcloud2_to_xyz(msg)  # (N, 3) float32, finite
+        layout = xyz_layout(msg)
     except PointCloud2Error as error:
         raise InputRejected('malformed', str(error)) from None
-    if len(xyz) < limits.min_points:
-        raise InputRejected('too_few_points', f'{len(xyz)} finite points < min_input_points '
-                            f'{limits.min_points}')
-    return Cloud(xyz=xyz, frame_id=frame_id, stamp=msg.header.stamp, stamp_ns=stamp_ns,
-                 received_s=received_s)
+    if count < limits.min_points:
+        raise InputRejected('too_few_points', f'{msg.width} x {msg.height} = {count} points < '
+                            f'min_input_points {limits.min_points}')
+    return Cloud(frame_id=frame_id, stamp=msg.header.stamp, stamp_ns=stamp_ns,
+                 received_s=received_s, layout=layout, min_points=limits.min_points)
 
 
 @dataclass(frozen=True)

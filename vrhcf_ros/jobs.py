@@ -1,10 +1,11 @@
 """What the register node's pipeline does with one job: describe, register, judge, publish.
 
-A `Job` is one pair (or the warm-up). `PairJobs.prepare` is the pipeline's first stage (the
-clouds' features through the cache, vrhcf_ros.features); `PairJobs.process` the second (the
-pair half of the registration, the estimator's decision, the outputs). Every pair handed to the
-pipeline ends in exactly one counter: registered, dropped as stale (`dropped`), an error
-(`failed`) or ``rejected.pair.registration_input``.
+A `Job` is one pair (or the warm-up). `PairJobs.prepare` is the pipeline's first stage (the clouds'
+points decoded, their features through the cache, vrhcf_ros.features); `PairJobs.process` the
+second (the pair half of the registration, the estimator's decision, the outputs). Every pair
+handed to the pipeline ends in exactly one counter: registered, dropped as stale (`dropped`), an
+error (`failed`), ``rejected.<side>.too_few_points`` (a cloud decoded with too few finite points)
+or ``rejected.pair.registration_input``.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from typing import Any, Callable, Mapping, Optional
 
 from msg_adapters import NS_PER_S
 from vrhcf_core.preprocess import InputError
+from vrhcf_ros.inputs import InputRejected
 from vrhcf_ros.memory import trim_heap
 from vrhcf_ros.pairing import Pair
 from vrhcf_ros.status import RegistrationStats
@@ -47,6 +49,8 @@ class PairJobs:
     stats_lock: threading.Lock
     values: Callable[[], Mapping[str, Any]]  # the parameters in force
     now_ns: Callable[[], int]  # the node clock
+    reject: Callable[[str, str, str], None] = lambda side, reason, detail: None
+    """Counts an input cloud found unusable when decoded: (side, reason key, detail)."""
 
     def dropped(self, job: Job) -> None:
         """A newer job replaced ``job`` in a pipeline slot."""
@@ -73,6 +77,11 @@ class PairJobs:
                                                                      job.pair.target)]
         if all(isinstance(value, float) for value in arrived):
             job.wait_s = started - max(arrived)
+        rejected = self._undecodable(job)
+        if rejected is not None:
+            if job.reply is not None:
+                job.reply.set(False, rejected)
+            return None
         try:
             job.features = self.describer(job.pair)
         except InputError as error:
@@ -114,6 +123,18 @@ class PairJobs:
                 job.reply.set(False, 'registration did not finish')
             trim_heap()  # the RSS back to the working set (vrhcf_ros.memory)
 
+    def _undecodable(self, job: Job) -> Optional[str]:
+        """Decode the pair's clouds (vrhcf_ros.inputs.Cloud); why not, when one or both are
+        unusable (each counted), else None."""
+        reasons = []
+        for side, cloud in (('source', job.pair.source), ('target', job.pair.target)):
+            try:
+                _ = cloud.xyz
+            except InputRejected as rejected:
+                self.reject(side, rejected.reason, rejected.detail)
+                reasons.append(f'{side} cloud rejected ({rejected.reason}): {rejected.detail}')
+        return '; '.join(reasons) or None
+
     def _input_rejected(self, error: InputError) -> str:
         with self.stats_lock:
             self.stats.rejected['pair.registration_input'] += 1
@@ -124,6 +145,9 @@ class PairJobs:
         """Register one pair and publish what passes the gate; returns (success, summary)."""
         if self.outputs.closed:
             return False, 'node is shutting down'
+        rejected = None if job.features is not None else self._undecodable(job)
+        if rejected is not None:  # no describe stage: the clouds are decoded here
+            return False, rejected
         values = self.values()
         source, target = job.pair.source, job.pair.target
         self.lifecycle.ensure_prior(target.frame_id, source.frame_id, values)

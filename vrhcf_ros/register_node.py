@@ -162,7 +162,7 @@ class RegisterNode(Node):
             self._registrar, self._estimator, self._describer, self._lifecycle,
             self._publication, self.outputs, self._throttle, self.get_logger(), self._stats,
             self._stats_lock, values=lambda: self._values,
-            now_ns=lambda: self.get_clock().now().nanoseconds)
+            now_ns=lambda: self.get_clock().now().nanoseconds, reject=self._reject)
         two_stages = self._describer is not None and self._values['pipeline']
         self._worker: Pipeline[Job] = Pipeline(
             self._jobs.process if two_stages or not self._describer else self._jobs.run,

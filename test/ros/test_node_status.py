@@ -51,6 +51,27 @@ def test_validate_cloud_accepts_and_rejects(rng):
     assert reason_of(bad) == 'malformed'
 
 
+def test_points_are_decoded_once_when_used(rng):
+    points = rng.uniform(-1, 1, (50, 3)).astype(np.float32)
+    points[::7] = np.nan  # 8 of 50 rows
+    msg = cloud(points)
+    received = validate_cloud(msg, LIMITS, now_ns=100 * 10**9, received_s=0.0)
+    assert not received.decoded  # arrival checked the header and the layout only
+    np.testing.assert_array_equal(received.xyz, points[np.isfinite(points).all(axis=1)])
+    assert received.decoded and received.xyz is received.xyz
+    # Too few finite points is found when the points are decoded, and every time they are read.
+    points[10:] = np.nan
+    sparse = validate_cloud(cloud(points), LIMITS, now_ns=100 * 10**9, received_s=0.0)
+    for _ in range(2):
+        with pytest.raises(InputRejected) as caught:
+            _ = sparse.xyz
+        assert caught.value.reason == 'too_few_points' and '8 finite points' in str(caught.value)
+    # A layout that cannot be read is rejected on arrival, as pointcloud2_to_xyz would.
+    no_z = cloud(points)
+    no_z.fields = [f for f in no_z.fields if f.name != 'z']
+    assert reason_of(no_z) == 'malformed'
+
+
 def test_stream_monitor_rate_age_delay_and_gaps():
     monitor = StreamMonitor('/cam', window_s=5.0)
     assert monitor.snapshot(0.0).age_s is None

@@ -166,9 +166,10 @@ def bad_clouds(peer, source):
     msg = cloud_msg(source, SOURCE_FRAME, stamp)
     msg.fields[0].datatype = PointField.INT8
     cases.append(('malformed', msg))
+    cases.append(('too_few_points', cloud_msg(source[:10], SOURCE_FRAME, stamp)))
     nan = source.copy()
     nan[10:] = np.nan
-    cases.append(('too_few_points', cloud_msg(nan, SOURCE_FRAME, stamp)))
+    cases.append(('too_few_points', cloud_msg(nan, SOURCE_FRAME, stamp)))  # found when decoded
     msg = cloud_msg(source[:1], SOURCE_FRAME, stamp)
     msg.width, msg.height = 100_000, 100_000  # absurd size claimed in the header
     cases.append(('too_large', msg))
@@ -183,11 +184,20 @@ def test_bad_input_fuzz(rng):
         source, target = small_clouds(rng)
         expected = {}
         answered = 0
+        def rejected(reason):
+            _, _, values = under_test.node.diagnostics_values()
+            return (values.get(f'rejected.source.{reason}', 0)
+                    + values.get(f'rejected.target.{reason}', 0))
+
         for round_index in range(3):
             for reason, bad in bad_clouds(peer, source):
                 source_pub.publish(bad)
                 target_pub.publish(bad)
                 expected[reason] = expected.get(reason, 0) + 2
+                # The header and layout are checked on arrival; the points (how many are
+                # finite) when the pair is registered, before a newer pair can replace it.
+                assert peer.wait_for(lambda r=reason: rejected(r) == expected[r], 15.0), (
+                    reason, rejected(reason), expected[reason])
                 stamp = publish_pair(peer, source_pub, target_pub, source, target)
                 answered += 1
                 assert peer.wait_for(
