@@ -10,6 +10,9 @@ of the `fast` grid):
   result is the same;
 - BatchNorm in eval mode is an affine map per channel, folded here into the preceding
   convolution's weight and bias;
+- every ReLU is a pass of its own over the activations (a quarter of the bf16 time) — on CPU the
+  twin runs each convolution and its ReLU as one oneDNN op, once a probe batch shows it agrees
+  with the separate ops (`FusedInferenceNet.fuse_relu`);
 - float32: on CPUs with bf16 units (oneDNN, AVX512-BF16 / AMX) the convolutions run in bfloat16
   with channels-last activations, about 3x faster than the training network in float32, with
   descriptors within a cosine of 0.9999 of the float32 ones (`test/core/test_inference.py`).
@@ -47,6 +50,15 @@ def resolve_precision(precision: str, device: str = 'cpu') -> str:
     if precision == 'auto':
         return 'bf16' if str(device) == 'cpu' and bf16_supported() else 'fp32'
     return precision
+
+
+def _pointwise_conv():
+    """oneDNN's convolution with the ReLU fused in (the op PyTorch's own CPU compiler emits for
+    conv + relu), or None where this build has no such op."""
+    try:
+        return torch.ops.mkldnn._convolution_pointwise
+    except (AttributeError, RuntimeError):
+        return None
 
 
 def _fold(conv: nn.Module, norm: nn.Module | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -89,6 +101,8 @@ class FusedInferenceNet(nn.Module):
                           for block in net.blocks_2d]
         self.pad_2d = (sum(pad[0] for _, pad, _ in self.layout_2d),
                        sum(pad[1] for _, pad, _ in self.layout_2d))
+        self.fused_relu = False  # fuse_relu() turns it on
+        self._pointwise = None
         self.latitude_head = None
         if net.latitude_head is not None:  # float32 (tiny): (B, D * Lat) -> (B, D)
             head = nn.Linear(net.latitude_head.in_features, net.latitude_head.out_features)
@@ -110,6 +124,38 @@ class FusedInferenceNet(nn.Module):
             biases.append(nn.Parameter(bias.to(self.dtype), requires_grad=False))
         return nn.ParameterList(weights), nn.ParameterList(biases)
 
+    def _conv(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+              padding: tuple[int, ...], dilation: tuple[int, ...], relu: bool) -> torch.Tensor:
+        """One folded layer: convolution, then ReLU when ``relu`` (fused on CPU when enabled)."""
+        if self.fused_relu and x.device.type == 'cpu':
+            return self._pointwise(x, weight, bias, list(padding), [1] * len(padding),
+                                   list(dilation), 1, 'relu' if relu else 'none', [None], '')
+        conv = F.conv3d if x.dim() == 5 else F.conv2d
+        x = conv(x, weight, bias, padding=padding, dilation=dilation)
+        return F.relu_(x) if relu else x
+
+    def fuse_relu(self, *, probe_batch: int = 8, min_cosine: float = 0.99999) -> bool:
+        """Run conv + ReLU as one oneDNN op on CPU (the ReLU pass over every activation was a
+        quarter of the bf16 time), if this build has the op and it agrees with the separate
+        ops on a random probe batch; returns whether it is on."""
+        self.fused_relu = False
+        self._pointwise = _pointwise_conv()
+        if self._pointwise is None or next(self.parameters()).device.type != 'cpu':
+            return False
+        probe = torch.rand(probe_batch, *self.grid,
+                           generator=torch.Generator().manual_seed(0))
+        with torch.inference_mode():
+            reference = self(probe)
+            self.fused_relu = True
+            try:
+                fused = self(probe)
+            except RuntimeError:
+                self.fused_relu = False
+                return False
+        cosine = F.cosine_similarity(fused, reference, dim=1).min().item()
+        self.fused_relu = bool(cosine >= min_cosine)
+        return self.fused_relu
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 4 or tuple(x.shape[1:]) != self.grid:
             raise ValueError(
@@ -122,19 +168,16 @@ class FusedInferenceNet(nn.Module):
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last_3d)
         for weight, bias in zip(self.weights_3d, self.biases_3d):
-            x = F.relu_(F.conv3d(x, weight, bias, padding=(0, 1, 0)))  # Lon shrinks by 2
+            x = self._conv(x, weight, bias, (0, 1, 0), (1, 1, 1), True)  # Lon shrinks by 2
         x = x.squeeze(2)  # (B, C, Lat, Lon)
         x = circular_pad_longitude(x, *self.pad_2d)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         for (dilation, pad, relu), weight, bias in zip(self.layout_2d, self.weights_2d,
                                                        self.biases_2d):
-            if pad[0] == pad[1]:
-                x = F.conv2d(x, weight, bias, dilation=dilation, padding=(pad[0], 0))
-            else:  # even kernel: zero latitude padding on one side more
-                x = F.conv2d(F.pad(x, (0, 0, *pad)), weight, bias, dilation=dilation)
-            if relu:
-                x = F.relu_(x)
+            if pad[0] != pad[1]:  # even kernel: zero latitude padding on one side more
+                x, pad = F.pad(x, (0, 0, *pad)), (0, 0)
+            x = self._conv(x, weight, bias, (pad[0], 0), dilation, relu)
         x = x.float()  # (B, D, Lat, Lon)
         if self.latitude_head is None:
             x = x.amax(dim=(2, 3))
@@ -146,4 +189,6 @@ class FusedInferenceNet(nn.Module):
 def fuse_for_inference(net: CylindricalConvNet, precision: str = 'auto') -> FusedInferenceNet:
     """`FusedInferenceNet` of `net` (in eval mode) at `precision` ('auto' | 'fp32' | 'bf16')."""
     device = next(net.parameters()).device
-    return FusedInferenceNet(net, precision=resolve_precision(precision, device.type)).to(device)
+    twin = FusedInferenceNet(net, precision=resolve_precision(precision, device.type)).to(device)
+    twin.fuse_relu()
+    return twin

@@ -112,3 +112,26 @@ def test_extractor_describes_with_the_twin():
     assert extractor(grids[:0]).shape == (0, net.descriptor_dim)
     with pytest.raises(ValueError, match='shape'):
         extractor(grids[:, :, :, :-1])
+
+
+@pytest.mark.parametrize('precision', ['fp32', 'bf16'])
+def test_fused_relu_matches_separate_ops(precision, monkeypatch):
+    if precision == 'bf16' and not bf16_supported():
+        pytest.skip('this CPU has no bf16 units (oneDNN)')
+    torch.manual_seed(4)
+    net = _trained_like(NETWORKS['lat_lon_none']())  # odd and even kernels, dilations
+    x = _grids(net, 32)
+    twin = fuse_for_inference(net, precision)
+    if not twin.fused_relu:  # a build without the oneDNN op: the fallback must be the same net
+        assert twin._pointwise is None
+    with torch.inference_mode():
+        fused = twin(x)
+        twin.fused_relu = False
+        separate = twin(x)
+    torch.testing.assert_close(fused, separate, atol=2e-5 if precision == 'fp32' else 2e-2,
+                               rtol=1e-4 if precision == 'fp32' else 2e-2)
+    # Without the op the twin keeps the separate convolution and ReLU.
+    monkeypatch.setattr('vrhcf_core.inference._pointwise_conv', lambda: None)
+    assert not twin.fuse_relu()
+    with torch.inference_mode():
+        torch.testing.assert_close(twin(x), separate)
