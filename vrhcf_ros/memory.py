@@ -14,7 +14,10 @@ the high-water mark of every arena and stays there:
   copied a few times between DDS, rmw and Python) otherwise gets new zeroed pages and page
   faults: a subscriber receiving 5 MB clouds at 15 Hz spent 13.7 ms of CPU per message with
   glibc's defaults and 7.4 ms with the buffers reused from the heap. The memory stays in the
-  heap until `trim_heap`, which the node runs after each registration.
+  heap until `trim_heap`, which the node runs after each registration, or until more than
+  ``trim_above`` bytes are free at the heap's top (the node: 16 MB; with 64 MB the node's RSS
+  peaked about 25 MB higher in `benchmarks/bench_node.py --duration 60`, 571-582 against
+  548-562 MB, for about 0.1-0.2 s more latency at p95, in two runs each).
 
 Both are no-ops returning False where glibc is not the allocator (musl, macOS, Windows).
 """
@@ -65,11 +68,15 @@ def trim_heap() -> bool:
     return bool(libc is not None and libc.malloc_trim(0))
 
 
-def keep_large_blocks(max_bytes: int) -> bool:
-    """Serve allocations up to ``max_bytes`` from the heap (no ``mmap`` per block) and only trim
-    the heap's top automatically above twice that; True when glibc took both settings."""
+def keep_large_blocks(max_bytes: int, *, trim_above: Optional[int] = None) -> bool:
+    """Serve allocations up to ``max_bytes`` from the heap (no ``mmap`` per block) and trim the
+    heap's top automatically once more than ``trim_above`` bytes are free there (default twice
+    ``max_bytes``); True when glibc took both settings."""
     if max_bytes < 1:
         raise ValueError(f'max_bytes must be >= 1, got {max_bytes}')
+    trim_above = 2 * max_bytes if trim_above is None else trim_above
+    if trim_above < 0:
+        raise ValueError(f'trim_above must be >= 0, got {trim_above}')
     libc = _glibc()
     return bool(libc is not None and libc.mallopt(_M_MMAP_THRESHOLD, int(max_bytes))
-                and libc.mallopt(_M_TRIM_THRESHOLD, int(2 * max_bytes)))
+                and libc.mallopt(_M_TRIM_THRESHOLD, int(trim_above)))

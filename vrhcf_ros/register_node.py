@@ -88,6 +88,7 @@ __all__ = ['NODE_NAME', 'RegisterNode', 'StartupError', 'main']
 NODE_NAME = 'vrhcf_register'
 MALLOC_ARENAS = 2  # vrhcf_ros.memory
 HEAP_BLOCKS_UP_TO = 32 << 20  # clouds of up to 32 MB reuse heap memory (vrhcf_ros.memory)
+HEAP_TRIM_ABOVE = 16 << 20  # and more than 16 MB free at the heap's top goes back to the OS
 SOURCE, TARGET = 'source', 'target'
 
 
@@ -453,7 +454,7 @@ def main(args: Optional[list[str]] = None, *,
     # mark (benchmarks/bench_node.py: RSS 510 -> 1600 MB in 60 s with both pipeline stages
     # busy; +21 MB/min with 2 arenas and a trim after each job).
     limit_arenas(MALLOC_ARENAS)
-    keep_large_blocks(HEAP_BLOCKS_UP_TO)
+    keep_large_blocks(HEAP_BLOCKS_UP_TO, trim_above=HEAP_TRIM_ABOVE)
     return spin.run(lambda: RegisterNode(registrar_factory=registrar_factory), name=NODE_NAME,
                     args=args, startup_errors=(StartupError,))
 

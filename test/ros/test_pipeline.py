@@ -141,4 +141,7 @@ def test_limit_arenas_validates_its_argument():
 def test_keep_large_blocks_validates_and_sets():
     with pytest.raises(ValueError, match='max_bytes'):
         memory.keep_large_blocks(0)
+    with pytest.raises(ValueError, match='trim_above'):
+        memory.keep_large_blocks(1 << 20, trim_above=-1)
     assert memory.keep_large_blocks(32 << 20) is memory.available()
+    assert memory.keep_large_blocks(32 << 20, trim_above=16 << 20) is memory.available()
