@@ -25,6 +25,7 @@ vrhcf_ros.outputs, which refuses once shutdown has begun.
 """
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from typing import Any, Optional
@@ -87,6 +88,7 @@ __all__ = ['NODE_NAME', 'RegisterNode', 'StartupError', 'main']
 
 NODE_NAME = 'vrhcf_register'
 MALLOC_ARENAS = 2  # vrhcf_ros.memory
+GIL_SWITCH_INTERVAL_S = 0.0005  # sys.setswitchinterval in main (Python's default: 0.005)
 HEAP_BLOCKS_UP_TO = 32 << 20  # clouds of up to 32 MB reuse heap memory (vrhcf_ros.memory)
 HEAP_TRIM_ABOVE = 16 << 20  # and more than 16 MB free at the heap's top goes back to the OS
 SOURCE, TARGET = 'source', 'target'
@@ -454,6 +456,11 @@ def main(args: Optional[list[str]] = None, *,
     # mark (benchmarks/bench_node.py: RSS 510 -> 1600 MB in 60 s with both pipeline stages
     # busy; +21 MB/min with 2 arenas and a trim after each job).
     limit_arenas(MALLOC_ARENAS)
+    # The executor thread releases and retakes the GIL many times per message; behind a
+    # registration thread each retake waits out the switch interval (a convoy), which starved
+    # the executor. benchmarks/bench_node.py --duration 60, two runs each: latency p95 1.60 /
+    # 2.10 s at Python's 5 ms, 1.32 / 1.69 s at 0.5 ms, with 17 % more pairs registered.
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     keep_large_blocks(HEAP_BLOCKS_UP_TO, trim_above=HEAP_TRIM_ABOVE)
     return spin.run(lambda: RegisterNode(registrar_factory=registrar_factory), name=NODE_NAME,
                     args=args, startup_errors=(StartupError,))
