@@ -233,13 +233,10 @@ def _point_to_plane_step(source: np.ndarray, target: np.ndarray,
         x = np.linalg.solve(jacobian.T @ jacobian, -jacobian.T @ residual)
     except np.linalg.LinAlgError:
         return np.eye(4)
-    alpha, beta, gamma = x[:3]
-    ca, sa, cb, sb, cg, sg = (np.cos(alpha), np.sin(alpha), np.cos(beta), np.sin(beta),
-                              np.cos(gamma), np.sin(gamma))
+    from scipy.spatial.transform import Rotation
+
     update = np.eye(4)
-    update[:3, :3] = (np.array([[cg, -sg, 0.0], [sg, cg, 0.0], [0.0, 0.0, 1.0]])
-                      @ np.array([[cb, 0.0, sb], [0.0, 1.0, 0.0], [-sb, 0.0, cb]])
-                      @ np.array([[1.0, 0.0, 0.0], [0.0, ca, -sa], [0.0, sa, ca]]))
+    update[:3, :3] = Rotation.from_euler('xyz', x[:3]).as_matrix()  # Rz(gamma) Ry(beta) Rx(alpha)
     update[:3, 3] = x[3:]
     return update
 
