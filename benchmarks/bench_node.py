@@ -131,6 +131,8 @@ def main() -> int:
         time.sleep(max(0.0, next_rss - time.monotonic()))
     cpu_after, own_after = proc.cpu_times(), sensor_proc.cpu_times()
     streamed_s = time.monotonic() - start
+    # The input streams as the node saw them while clouds came (its 5 s windows are empty later).
+    streaming_status = diags[-1].status[1:] if diags else []
     sent, published_until = channel.get(timeout=60)
     sensors.join(10)
     time.sleep(8.0)
@@ -151,7 +153,7 @@ def main() -> int:
           f"{values['pairs_registered']} accepted {values['pairs_accepted']} dropped_stale "
           f"{stale} ({stale / pairs if pairs else float('nan'):.0%} of the pairs) "
           f"quality_rejects {values['quality_rejected_total']}")
-    for status in diags[-1].status[1:]:  # the input streams: stamp -> callback delay
+    for status in streaming_status:  # the input streams: stamp -> callback delay
         stream = {kv.key: kv.value for kv in status.values}
         if 'Largest timestamp delay in window' in stream:
             print(f"input {status.name}: stamp->callback delay latest "
