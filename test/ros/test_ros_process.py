@@ -135,7 +135,8 @@ def test_console_script_ready_and_exits_cleanly(peer, sig):
     try:
         ready_s = wait_ready(node, peer)
         assert ready_s < READY_LIMIT_S, f'ready after {ready_s:.1f} s'
-        response = peer.call(Trigger, f'{NODE}/register')
+        # Idempotent here (no pair yet): a response lost to discovery is asked for again.
+        response = peer.call(Trigger, f'{NODE}/register', attempts=3)
         assert not response.success and 'no source/target pair' in response.message
         assert 'range_m=[0.4, 4.5]' in node.output  # source.*_range_m from the file
         status, exit_s = node.stop(sig)

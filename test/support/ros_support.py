@@ -383,17 +383,26 @@ class Peer:
     def wait_for_subscribers(self, publisher, count: int = 1, timeout_s: float = 15.0) -> bool:
         return self.wait_for(lambda: publisher.get_subscription_count() >= count, timeout_s)
 
-    def call(self, srv_type, name: str, request=None, timeout_s: float = 30.0):
+    def call(self, srv_type, name: str, request=None, timeout_s: float = 30.0,
+             attempts: int = 1):
+        """The service's response; with ``attempts`` > 1 (idempotent requests only) the request
+        is sent again after ``timeout_s / attempts`` without an answer. wait_for_service only
+        says the request can reach the server: a response sent before the server has matched
+        the new client's response reader is lost (Fast DDS discovery; ros2/rmw_fastrtps#238,
+        ros2/ros2#1017), which a loaded machine made happen once in a full test run."""
         client = self.node.create_client(srv_type, name)
         try:
             if not client.wait_for_service(timeout_sec=timeout_s):
                 raise TimeoutError(f'service {name} not available')
-            future = client.call_async(request if request is not None else srv_type.Request())
-            done = threading.Event()
-            future.add_done_callback(lambda _: done.set())
-            if not done.wait(timeout_s):
-                raise TimeoutError(f'service {name} did not answer in {timeout_s} s')
-            return future.result()
+            for _ in range(attempts):
+                future = client.call_async(request if request is not None
+                                           else srv_type.Request())
+                done = threading.Event()
+                future.add_done_callback(lambda _, done=done: done.set())
+                if done.wait(timeout_s / attempts):
+                    return future.result()
+            raise TimeoutError(f'service {name} did not answer in {timeout_s} s '
+                               f'({attempts} attempts)')
         finally:
             self.node.destroy_client(client)
 
