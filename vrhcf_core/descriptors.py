@@ -16,9 +16,9 @@ from typing import Optional
 import numpy as np
 
 from vrhcf_core.config import DESCRIPTOR_KINDS, PatchConfig, VoxelGridConfig
-from vrhcf_core.lrf import align_patches, compute_lrf
-from vrhcf_core.patches import extract_patches
-from vrhcf_core.voxelization import normalize_grid, spherical_voxelize
+from vrhcf_core.lrf import align_patch_set, compute_lrf_set
+from vrhcf_core.patches import extract_patch_set
+from vrhcf_core.voxelization import normalize_grid, spherical_voxelize_set
 
 __all__ = ['DESCRIPTOR_KINDS', 'DescriptorExtractor', 'SphericalGrids', 'describe_fpfh',
            'describe_keypoints', 'grids_from_config', 'resolve_device']
@@ -45,17 +45,20 @@ def describe_keypoints(points: np.ndarray, centers: np.ndarray, *, radius_m: flo
     """Normalized spherical voxel grids of the patches around `centers` (K, 3) in `points`."""
     timings = {}
     start = time.perf_counter()
-    patches, counts = extract_patches(points, centers, radius_m=radius_m,
-                                      num_points=num_points, rng=rng)  # (K, P, 3), (K,)
+    # The patches as distinct points with multiplicities (vrhcf_core.patches.PatchSet): the
+    # grids of the dense (K, P, 3) patches for 40 % of the work on 0.05 m clouds.
+    patch_set = extract_patch_set(points, centers, radius_m=radius_m, num_points=num_points,
+                                  rng=rng)
+    counts = patch_set.counts
     timings['patches'] = time.perf_counter() - start
     start = time.perf_counter()
-    lrf = compute_lrf(patches, counts, radius_m=radius_m)  # (K, 3, 3)
-    local = align_patches(patches, lrf)  # (K, P, 3)
+    lrf = compute_lrf_set(patch_set, radius_m=radius_m)  # (K, 3, 3)
+    local = align_patch_set(patch_set, lrf)  # (T, 3)
     timings['lrf'] = time.perf_counter() - start
     start = time.perf_counter()
-    grids = spherical_voxelize(local, counts, radius_m=radius_m, num_radial=num_radial,
-                               num_latitude=num_latitude, num_longitude=num_longitude,
-                               soft=soft)  # (K, R, Lat, Lon)
+    grids = spherical_voxelize_set(local, patch_set, radius_m=radius_m, num_radial=num_radial,
+                                   num_latitude=num_latitude, num_longitude=num_longitude,
+                                   soft=soft)  # (K, R, Lat, Lon)
     grids = normalize_grid(grids, method=normalization)
     timings['voxelize'] = time.perf_counter() - start
     return SphericalGrids(grids=grids, lrf=lrf, counts=counts, timings=timings)

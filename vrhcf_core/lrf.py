@@ -29,12 +29,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from vrhcf_core.patches import PatchSet
 from vrhcf_core.preprocess import InputError
 
-__all__ = ['compute_lrf', 'align_patches']
+__all__ = ['align_patch_set', 'align_patches', 'compute_lrf', 'compute_lrf_set']
 
 # Tangent-plane sums shorter than this fraction of their summed lengths are treated as cancelled.
 _X_CANCEL_RATIO = 1e-3
+# Upper-triangle entries (i, j) of a 3 x 3 symmetric matrix, and the full matrix from them.
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_SYMMETRIC = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
 
 
 def _check_patches(patches: np.ndarray) -> np.ndarray:
@@ -84,12 +88,63 @@ def compute_lrf(
     if num_patches == 0:
         return np.zeros((0, 3, 3), np.float32)
 
-    points = patches  # (K, P, 3) float32
-    distance = np.sqrt(np.einsum('kpi,kpi->kp', points, points, optimize=True))  # (K, P)
-    weight = np.maximum(np.float32(radius_m) - distance, 0.0)  # (K, P)
-    scatter = np.matmul((points * weight[..., None]).transpose(0, 2, 1), points)  # (K, 3, 3)
-    weight_sum = weight.sum(axis=1, dtype=np.float64)  # (K,)
-    covariance = scatter.astype(np.float64) / np.maximum(weight_sum, 1e-30)[:, None, None]
+    num_slots = patches.shape[1]
+    if num_slots == 0:  # no points at all: no geometry
+        return np.tile(np.eye(3, dtype=np.float32), (num_patches, 1, 1))
+    patch = np.repeat(np.arange(num_patches, dtype=np.intp), num_slots)
+    offsets = np.arange(num_patches + 1, dtype=np.intp) * num_slots
+    return _frames(patches.reshape(-1, 3), None, patch, offsets, counts, radius_m, view_vectors)
+
+
+def compute_lrf_set(patch_set: PatchSet, *, radius_m: float,
+                    view_vectors: np.ndarray | None = None) -> np.ndarray:
+    """`compute_lrf` of the dense patches a `PatchSet` stands for (the same frames, to float
+    rounding), from its distinct points and their multiplicities. Returns (K, 3, 3) float32."""
+    radius_m = float(radius_m)
+    if not np.isfinite(radius_m) or radius_m <= 0.0:
+        raise InputError(f'radius_m must be finite and > 0, got {radius_m}')
+    num_patches = patch_set.num_patches
+    if view_vectors is not None:
+        view_vectors = np.asarray(view_vectors, dtype=np.float64)
+        if view_vectors.shape != (num_patches, 3):
+            raise InputError(
+                f'view_vectors must have shape ({num_patches}, 3), got {view_vectors.shape}'
+            )
+    if num_patches == 0:
+        return np.zeros((0, 3, 3), np.float32)
+    return _frames(patch_set.points, patch_set.weights, patch_set.patch, patch_set.offsets,
+                   patch_set.counts, radius_m, view_vectors)
+
+
+def _frames(points: np.ndarray, multiplicity: np.ndarray | None, patch: np.ndarray,
+            offsets: np.ndarray, counts: np.ndarray | None, radius_m: float,
+            view_vectors: np.ndarray | None) -> np.ndarray:
+    """The LRF of every patch from its entries: points (T, 3) float32, each counted
+    `multiplicity` (T,) times (None: once), entries offsets[k]:offsets[k + 1] (all non-empty)
+    belonging to patch k = patch[t]."""
+    starts = offsets[:-1]
+
+    def total(values: np.ndarray, dtype=None) -> np.ndarray:  # per-patch sums of entry values
+        summed = np.add.reduceat(values, starts, axis=0)
+        return summed if dtype is None else summed.astype(dtype)
+
+    lengths = np.diff(offsets)
+
+    def each(values: np.ndarray) -> np.ndarray:  # a per-patch value for every entry
+        return np.repeat(values, lengths, axis=0)
+
+    distance = np.sqrt(np.einsum('ti,ti->t', points, points))  # (T,)
+    weight = np.maximum(np.float32(radius_m) - distance, 0.0)  # (T,)
+    mass = weight if multiplicity is None else weight * multiplicity  # (T,) weight x copies
+    # The six distinct products of the weighted scatter matrix, summed per patch.
+    weighted = points * mass[:, None]  # (T, 3)
+    products = np.empty((points.shape[0], 6), np.float32)
+    for column, (i, j) in enumerate(_UPPER):
+        np.multiply(weighted[:, i], points[:, j], out=products[:, column])
+    upper = total(products, np.float64)  # (K, 6)
+    scatter = upper[:, _SYMMETRIC]  # (K, 3, 3)
+    weight_sum = total(mass.astype(np.float64))  # (K,)
+    covariance = scatter / np.maximum(weight_sum, 1e-30)[:, None, None]
     covariance = 0.5 * (covariance + covariance.transpose(0, 2, 1))
     finite = np.isfinite(covariance).all(axis=(1, 2))  # (K,) False for NaN/Inf input
     covariance[~finite] = 0.0  # eigh does not converge on NaN
@@ -97,26 +152,28 @@ def compute_lrf(
     z_axis = eigenvectors[:, :, 0]  # (K, 3)
     major = eigenvectors[:, :, 2]  # (K, 3)
 
-    height = np.matmul(points, z_axis.astype(np.float32)[:, :, None])[..., 0]  # (K, P)
+    height = np.einsum('ti,ti->t', points, each(z_axis.astype(np.float32)))  # (T,)
     if view_vectors is None:
-        flip = (weight * height).sum(axis=1, dtype=np.float64) > 0.0  # (K,)
+        flip = total((mass * height).astype(np.float64)) > 0.0  # (K,)
     else:
         flip = np.einsum('ki,ki->k', z_axis, view_vectors) < 0.0
     sign = np.where(flip, -1.0, 1.0)  # (K,)
     z_axis = z_axis * sign[:, None]
-    height *= sign.astype(np.float32)[:, None]
+    height *= each(sign.astype(np.float32))
 
     # TOLDI x axis: sum_i w1 * w2 * (p_i - (p_i . z) z), with w1 * w2 = (w_i * h_i)^2. The
     # projection is applied to the summed vector, which is the same by linearity.
-    x_weight = np.square(weight * height)  # (K, P)
-    x_raw = np.matmul(x_weight[:, None, :], points)[:, 0].astype(np.float64)  # (K, 3)
+    x_weight = np.square(weight * height)  # (T,)
+    if multiplicity is not None:
+        x_weight *= multiplicity
+    x_raw = total(points * x_weight[:, None], np.float64)  # (K, 3)
     x_sum = x_raw - np.einsum('ki,ki->k', x_raw, z_axis)[:, None] * z_axis
     tangent_length = np.sqrt(np.maximum(np.square(distance) - np.square(height), 0.0))
-    x_scale = np.einsum('kp,kp->k', x_weight, tangent_length, dtype=np.float64)  # (K,)
+    x_scale = total((x_weight * tangent_length).astype(np.float64))  # (K,)
     x_length = np.linalg.norm(x_sum, axis=1)
     x_ok = (x_length > _X_CANCEL_RATIO * x_scale) & (x_scale > 0.0)
-    major_height = np.matmul(points, major.astype(np.float32)[:, :, None])[..., 0]  # (K, P)
-    major_side = np.einsum('kp,kp->k', weight, major_height, dtype=np.float64)
+    major_height = np.einsum('ti,ti->t', points, each(major.astype(np.float32)))  # (T,)
+    major_side = total((mass * major_height).astype(np.float64))
     major = major * np.where(major_side < 0.0, -1.0, 1.0)[:, None]
     x_unit = x_sum / np.maximum(x_length, 1e-300)[:, None]
     x_axis = np.where(x_ok[:, None], x_unit, major)  # unit length, orthogonal to z
@@ -126,8 +183,11 @@ def compute_lrf(
     y_axis = np.cross(z_axis, x_axis)
     lrf = np.stack([x_axis, y_axis, z_axis], axis=1)  # (K, 3, 3)
 
-    # Fewer than two weighted points off the center: no geometry to build a frame from.
-    support = np.count_nonzero((weight > 0.0) & (distance > 1e-6 * radius_m), axis=1)  # (K,)
+    # Fewer than two weighted points off the center (copies count): no geometry for a frame.
+    off_center = ((weight > 0.0) & (distance > 1e-6 * radius_m)).astype(np.float32)
+    if multiplicity is not None:
+        off_center *= multiplicity
+    support = total(off_center)  # (K,)
     degenerate = (support < 2) | ~finite | ~(weight_sum > 0.0) | ~(x_norm > 0.5)
     degenerate |= ~np.isfinite(lrf).all(axis=(1, 2))
     if counts is not None:
@@ -152,3 +212,11 @@ def align_patches(patches: np.ndarray, lrf: np.ndarray) -> np.ndarray:
         raise InputError(f'lrf must have shape ({patches.shape[0]}, 3, 3), got {lrf.shape}')
     frames = np.asarray(lrf, dtype=np.float32)
     return np.matmul(patches, frames.transpose(0, 2, 1))  # (K, P, 3)
+
+
+def align_patch_set(patch_set: PatchSet, lrf: np.ndarray) -> np.ndarray:
+    """`align_patches` for a `PatchSet`: (T, 3) float32, every entry in its patch's frame."""
+    lrf = np.asarray(lrf, dtype=np.float32)
+    if lrf.shape != (patch_set.num_patches, 3, 3):
+        raise InputError(f'lrf must have shape ({patch_set.num_patches}, 3, 3), got {lrf.shape}')
+    return np.einsum('tij,tj->ti', lrf[patch_set.patch], patch_set.points)

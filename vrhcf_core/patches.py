@@ -4,23 +4,22 @@ For each center, the cloud points within `radius_m` are gathered, `num_points` o
 kept and expressed relative to the center, and the center itself is stored last as the zero
 vector (the authors' `build_patch_input` keeps the keypoint as the last point too).
 
-How the selection stays vectorized: the cloud is shuffled once with `rng` before the KD-tree is
-built, and `cKDTree.query_ball_point` returns each neighbour list sorted by (shuffled) index, i.e.
-in uniformly random order. The first P - 1 entries of a list are then a uniform random choice
+How the selection stays vectorized: the cloud is shuffled once with `rng` before the search
+index is built, and each neighbour list is sorted by (shuffled) index, i.e. put in uniformly
+random order. The first P - 1 entries of a list are then a uniform random choice
 without replacement; a list shorter than P - 1 is repeated cyclically, so every neighbour appears
 floor or ceil((P - 1) / n) times, which is what the authors' tile-then-random-fill does. All
 lists are gathered with one flat index array, without a Python loop over keypoints.
 """
 from __future__ import annotations
 
-import itertools
+from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from vrhcf_core.preprocess import InputError, RngLike, as_generator
 
-__all__ = ['extract_patches']
+__all__ = ['PatchSet', 'extract_patch_set', 'extract_patches']
 
 
 def _check_cloud(array: np.ndarray, name: str) -> np.ndarray:
@@ -33,6 +32,55 @@ def _check_cloud(array: np.ndarray, name: str) -> np.ndarray:
     if not np.isfinite(array).all():
         raise InputError(f'{name} must be finite (run sanitize_points first)')
     return array
+
+
+def _check_arguments(points, centers, radius_m,
+                     num_points) -> tuple[np.ndarray, np.ndarray, float]:
+    points = _check_cloud(points, 'points')
+    centers = _check_cloud(centers, 'centers')
+    try:
+        radius_m = float(radius_m)
+    except (TypeError, ValueError):
+        raise InputError(f'radius_m must be a number > 0, got {radius_m!r}') from None
+    if not np.isfinite(radius_m) or radius_m <= 0.0:
+        raise InputError(f'radius_m must be finite and > 0, got {radius_m}')
+    if isinstance(num_points, bool) or not isinstance(num_points, (int, np.integer)):
+        raise InputError(f'num_points must be an int >= 2, got {num_points!r}')
+    if num_points < 2:
+        raise InputError(f'num_points must be >= 2 (neighbours plus the center), got {num_points}')
+    if points.shape[0] == 0:
+        raise InputError('points must hold at least one point')
+    return points, centers, radius_m
+
+
+def _neighbours(points: np.ndarray, centers: np.ndarray, radius_m: float,
+                rng: RngLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cloud in random order (N, 3), every center's neighbour list in it flattened (sum n,)
+    int64 (each list ascending, i.e. in random order of the original points) and the list
+    lengths (K,) int64.
+
+    Open3D's fixed-radius search (a spatial hash, C++ threads) returns the lists as flat arrays:
+    3-4x faster here than `cKDTree.query_ball_point`, whose Python lists cost more than the
+    search. Its test is strict (d^2 < r^2 in float32), so the search radius is widened by one
+    part in 10^6 to keep points at distance r; each list is then sorted by index.
+    """
+    import open3d as o3d
+
+    order = as_generator(rng).permutation(points.shape[0])  # (N,) random rank of every point
+    shuffled = points[order]  # (N, 3)
+    search_radius = radius_m * (1.0 + 1e-6)
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(shuffled))
+    if not nns.fixed_radius_index(search_radius):
+        raise RuntimeError('open3d: building the fixed-radius index failed')
+    indices, _, splits = nns.fixed_radius_search(o3d.core.Tensor(centers), search_radius,
+                                                 sort=False)
+    counts = np.diff(splits.numpy().astype(np.int64))  # (K,)
+    # Sort every list by index with one sort of (list, index) keys (lists are contiguous).
+    keys = np.repeat(np.arange(centers.shape[0], dtype=np.int64), counts) << 32
+    keys |= indices.numpy().astype(np.int64)
+    keys.sort()
+    keys &= 0xFFFFFFFF
+    return shuffled, keys, counts
 
 
 def extract_patches(
@@ -60,36 +108,12 @@ def extract_patches(
         counts: (K,) int64, number of distinct cloud points within radius_m of each center
             before resampling (the center counts when it is a cloud point).
     """
-    points = _check_cloud(points, 'points')
-    centers = _check_cloud(centers, 'centers')
-    try:
-        radius_m = float(radius_m)
-    except (TypeError, ValueError):
-        raise InputError(f'radius_m must be a number > 0, got {radius_m!r}') from None
-    if not np.isfinite(radius_m) or radius_m <= 0.0:
-        raise InputError(f'radius_m must be finite and > 0, got {radius_m}')
-    if isinstance(num_points, bool) or not isinstance(num_points, (int, np.integer)):
-        raise InputError(f'num_points must be an int >= 2, got {num_points!r}')
-    if num_points < 2:
-        raise InputError(f'num_points must be >= 2 (neighbours plus the center), got {num_points}')
-    if points.shape[0] == 0:
-        raise InputError('points must hold at least one point')
-
+    points, centers, radius_m = _check_arguments(points, centers, radius_m, num_points)
     num_centers, num_slots = centers.shape[0], int(num_points) - 1
     if num_centers == 0:
         return np.zeros((0, num_points, 3), np.float32), np.zeros(0, np.int64)
-
-    order = as_generator(rng).permutation(points.shape[0])  # (N,) random rank of every point
-    shuffled = points[order]  # (N, 3)
-    tree = cKDTree(shuffled)
-    neighbour_lists = tree.query_ball_point(
-        centers, radius_m, workers=-1, return_sorted=True
-    )  # (K,) object array of ascending index lists
-    counts = np.fromiter(map(len, neighbour_lists), dtype=np.int64, count=num_centers)  # (K,)
-    total = int(counts.sum())
-    flat = np.fromiter(
-        itertools.chain.from_iterable(neighbour_lists), dtype=np.int64, count=total
-    )  # (sum counts,)
+    shuffled, flat, counts = _neighbours(points, centers, radius_m, rng)
+    total = flat.shape[0]
 
     # Slot j of patch k takes entry j mod n_k of its list; patches with n_k = 0 point at a
     # sentinel row equal to their center, which becomes exactly zero after centring.
@@ -112,3 +136,79 @@ def extract_patches(
     patches = source[gather]  # (K, P, 3)
     patches -= centers[:, None, :]
     return patches, counts
+
+
+@dataclass(frozen=True)
+class PatchSet:
+    """The patches of `extract_patches` with every distinct point once, weighted by how often
+    the dense (K, P, 3) layout holds it.
+
+    A patch with n < P - 1 neighbours repeats its list cyclically in the dense layout, so that
+    most slots are copies (on 0.05 m clouds with r = 0.35 m about 60 % of them). Every stage
+    after the patches (LRF, voxel grid) sums over a patch's points, and a sum over copies is the
+    same sum over distinct points times their multiplicity: this layout gives those stages the
+    same result (to float rounding) for 40 % of the work.
+
+    Entries are grouped by patch in patch order: entries offsets[k]:offsets[k + 1] belong to
+    patch k, its neighbours first (at most P - 1 of them) and the center (the zero vector) last.
+    A patch without neighbours holds only the center, with weight P.
+    """
+
+    points: np.ndarray  # (T, 3) float32, relative to the patch's center
+    weights: np.ndarray  # (T,) float32 multiplicity of each entry in the dense layout
+    patch: np.ndarray  # (T,) intp, the patch of each entry (non-decreasing)
+    offsets: np.ndarray  # (K + 1,) intp, offsets[k]: first entry of patch k
+    counts: np.ndarray  # (K,) int64 distinct cloud points within radius_m of each center
+    num_points: int  # P of the dense layout (sum of a patch's weights)
+
+    @property
+    def num_patches(self) -> int:
+        return int(self.counts.shape[0])
+
+    def segment_sum(self, values: np.ndarray) -> np.ndarray:
+        """Per-patch sums (K, ...) of per-entry `values` (T, ...); every patch has an entry."""
+        if self.num_patches == 0:
+            return np.zeros((0,) + values.shape[1:], values.dtype)
+        return np.add.reduceat(values, self.offsets[:-1], axis=0)
+
+
+def extract_patch_set(
+    points: np.ndarray,
+    centers: np.ndarray,
+    *,
+    radius_m: float,
+    num_points: int,
+    rng: RngLike = None,
+) -> PatchSet:
+    """`extract_patches` as a `PatchSet`: the same neighbours (for the same `rng`) with their
+    multiplicities instead of their copies. Arguments and errors as `extract_patches`."""
+    points, centers, radius_m = _check_arguments(points, centers, radius_m, num_points)
+    num_centers, num_slots = centers.shape[0], int(num_points) - 1
+    if num_centers == 0:
+        return PatchSet(np.zeros((0, 3), np.float32), np.zeros(0, np.float32),
+                        np.zeros(0, np.intp), np.zeros(1, np.intp), np.zeros(0, np.int64),
+                        int(num_points))
+    shuffled, flat, counts = _neighbours(points, centers, radius_m, rng)
+
+    # Patch k keeps the first min(n_k, P - 1) entries of its (randomly ordered) list: a random
+    # choice without replacement, or all of them. In the dense layout slot s holds entry
+    # s mod n_k, so entry j of a short list fills q + (j < rem) slots, q, rem = divmod(P - 1, n).
+    kept = np.minimum(counts, num_slots)  # (K,)
+    offsets = np.zeros(num_centers + 1, np.intp)
+    np.cumsum(kept + 1, out=offsets[1:])  # each patch: its kept neighbours, then the center
+    total = int(offsets[-1])
+    centre_entry = offsets[1:] - 1  # (K,)
+    patch = np.repeat(np.arange(num_centers, dtype=np.intp), kept + 1)  # (T,)
+    position = np.arange(total, dtype=np.intp)
+    position -= offsets[:-1][patch]  # (T,) j within the patch
+    starts = np.cumsum(counts) - counts  # (K,) into `flat`
+    rows = np.append(flat, 0)[starts[patch] + position]  # (T,) the centre entries fixed below
+    rows[centre_entry] = points.shape[0] + np.arange(num_centers)
+    source = np.concatenate([shuffled, centers])  # (N + K, 3): center k at row N + k
+    local = source[rows]
+    local -= centers[patch]  # the center rows become exactly zero
+
+    quotient, remainder = np.divmod(num_slots, np.maximum(counts, 1))  # (K,)
+    weights = (quotient[patch] + (position < remainder[patch])).astype(np.float32)
+    weights[centre_entry] = np.where(counts == 0, num_points, 1)  # an empty patch: P zero slots
+    return PatchSet(local, weights, patch, offsets, counts, int(num_points))

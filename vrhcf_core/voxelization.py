@@ -32,10 +32,11 @@ default) concatenates 1x, 2x and 3x radially pooled copies of the grid (`Multisc
 without dividing by anything. 'sphere' divides the whole grid by its total mass (the ablation
 baseline), 'none' leaves counts as they are. Empty layers or balls give zeros, never NaN.
 
-Accumulation is one `np.bincount` over flat voxel indices per chunk of patches, with no Python
-loop over patches or points. Measured here for 4M entries: bincount ~110 ms, np.add.at ~110 ms,
-torch scatter_add_ ~30 ms on an idle machine; numpy is kept because torch's intra-op threads
-made element-wise work up to 20x slower when the two cores were shared with other processes
+Accumulation is one `np.add.at` over flat voxel indices per chunk of points, with no Python loop
+over patches or points. An earlier measurement for 4M entries: bincount ~110 ms, np.add.at
+~110 ms, torch scatter_add_ ~30 ms on an idle machine; with numpy 2.4 add.at takes 1.7 ms for
+1.1 M entries where bincount takes 5.6 ms. numpy is kept because torch's intra-op threads made
+element-wise work up to 20x slower when the two cores were shared with other processes
 (a robot's CPU usually is), while single-threaded numpy degrades gracefully.
 """
 from __future__ import annotations
@@ -45,14 +46,18 @@ import math
 import numpy as np
 
 from vrhcf_core.config import NORMALIZATION_METHODS
+from vrhcf_core.patches import PatchSet
 from vrhcf_core.preprocess import InputError
 
-__all__ = ['NORMALIZATION_METHODS', 'spherical_voxelize', 'normalize_grid']
+__all__ = ['NORMALIZATION_METHODS', 'normalize_grid', 'spherical_voxelize',
+           'spherical_voxelize_set']
 
-# Points per bincount call: bounds the temporaries (8 corners x int64 index + float weight, about
-# 6 MB at 2^16 points). Smaller chunks were also faster (cache-resident): 3000 patches x 384
-# points took 0.23 s at 2^19 points per chunk and 0.10-0.15 s at 2^16, and peak RSS fell ~60 MB.
-_CHUNK_POINTS = 1 << 16
+# Points per accumulation call: bounds the temporaries (8 corners x int64 index + float weight,
+# about 3 MB at 2^15 points). Smaller chunks were also faster (cache-resident): 3000 patches x 384
+# points took 0.23 s at 2^19 points per chunk and 0.10-0.15 s at 2^16, and peak RSS fell ~60 MB;
+# the 141 k weighted entries of 1000 real-scan patches took 16 ms at 2^16-2^18 and 10 ms at 2^15
+# (2^13-2^15 alike).
+_CHUNK_POINTS = 1 << 15
 
 
 def _check_bins(value: int, name: str) -> int:
@@ -126,32 +131,90 @@ def spherical_voxelize(
     patches_per_chunk = max(1, _CHUNK_POINTS // max(num_slots, 1))
     for first in range(0, num_patches, patches_per_chunk):
         chunk = local_patches[first:first + patches_per_chunk]  # (C, P, 3)
-        flat, weight = _voxel_entries(chunk, radius_m, num_r, num_lat, num_lon, soft)
-        grid[first:first + chunk.shape[0]] = np.bincount(
-            flat, weights=weight, minlength=chunk.shape[0] * cells
-        ).reshape(chunk.shape[0], cells)
+        patch = np.arange(first, first + chunk.shape[0], dtype=np.intp)
+        base = np.repeat(patch * cells, num_slots)  # (M,) into the flat grid
+        flat, weight = _voxel_entries(chunk.reshape(-1, 3), base, None, radius_m, num_r,
+                                      num_lat, num_lon, soft)
+        _accumulate(grid, flat, weight)
     grid = grid.reshape(num_patches, num_r, num_lat, num_lon)
     if counts is not None:
         grid[counts == 0] = 0.0
     return grid
 
 
+def spherical_voxelize_set(
+    local_points: np.ndarray,
+    patch_set: PatchSet,
+    *,
+    radius_m: float,
+    num_radial: int,
+    num_latitude: int,
+    num_longitude: int,
+    soft: bool = True,
+) -> np.ndarray:
+    """`spherical_voxelize` of the dense patches a `PatchSet` stands for: each entry counts
+    with its multiplicity, so the grids equal the dense ones (to float rounding).
+
+    Args:
+        local_points: (T, 3) the set's entries in their patch's frame (`align_patch_set`).
+        patch_set: the `PatchSet` they come from (patch of each entry, weights, counts).
+        radius_m, num_radial, num_latitude, num_longitude, soft: as `spherical_voxelize`.
+
+    Returns:
+        (K, R, Lat, Lon) float32; patches with count 0 are all zero.
+    """
+    local_points = np.asarray(local_points, dtype=np.float32)
+    if local_points.shape != patch_set.points.shape:
+        raise InputError(f'local_points must have shape {patch_set.points.shape}, got '
+                         f'{local_points.shape}')
+    radius_m = float(radius_m)
+    if not math.isfinite(radius_m) or radius_m <= 0.0:
+        raise InputError(f'radius_m must be finite and > 0, got {radius_m}')
+    num_r = _check_bins(num_radial, 'num_radial')
+    num_lat = _check_bins(num_latitude, 'num_latitude')
+    num_lon = _check_bins(num_longitude, 'num_longitude')
+    num_patches = patch_set.num_patches
+    cells = num_r * num_lat * num_lon
+    grid = np.zeros((num_patches, cells), dtype=np.float32)  # (K, R * Lat * Lon)
+    offsets = patch_set.offsets
+    first = 0
+    while first < num_patches:
+        # Patches first .. last - 1, about _CHUNK_POINTS entries (at least one patch).
+        last = int(np.searchsorted(offsets, offsets[first] + _CHUNK_POINTS, side='right')) - 1
+        last = min(max(last, first + 1), num_patches)
+        entries = slice(int(offsets[first]), int(offsets[last]))
+        base = patch_set.patch[entries] * cells  # (M,) into the flat grid
+        flat, weight = _voxel_entries(local_points[entries], base, patch_set.weights[entries],
+                                      radius_m, num_r, num_lat, num_lon, soft)
+        _accumulate(grid, flat, weight)
+        first = last
+    grid = grid.reshape(num_patches, num_r, num_lat, num_lon)
+    grid[patch_set.counts == 0] = 0.0
+    return grid
+
+
+def _accumulate(grid: np.ndarray, flat: np.ndarray, weight: np.ndarray | None) -> None:
+    """grid.flat[flat] += weight (1 each when None), repeated indices summed."""
+    np.add.at(grid.reshape(-1), flat, np.float32(1.0) if weight is None else weight)
+
+
 def _voxel_entries(
-    chunk: np.ndarray, radius_m: float, num_r: int, num_lat: int, num_lon: int, soft: bool
+    points: np.ndarray, base: np.ndarray, multiplicity: np.ndarray | None, radius_m: float,
+    num_r: int, num_lat: int, num_lon: int, soft: bool
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Flat voxel indices (into a (C, R * Lat * Lon) grid) and weights of a chunk's points.
+    """Flat voxel indices and weights of points (M, 3) whose grid starts at flat index `base`
+    (M,) (patch index x cells), each counted `multiplicity` (M,) times (None: once).
 
     float32 throughout: bin coordinates need no more, and it halves the memory traffic.
     """
-    num_chunk, num_slots = chunk.shape[:2]
-    points = chunk.reshape(-1, 3).astype(np.float32, copy=False)  # (M, 3)
-    cells = num_r * num_lat * num_lon
-    base = np.repeat(np.arange(num_chunk, dtype=np.intp) * cells, num_slots)  # (M,)
+    points = points.astype(np.float32, copy=False)  # (M, 3)
     radius, polar, azimuth = _spherical_coordinates(points)
     inside = radius <= np.float32(radius_m)
     if not inside.all():
         base, radius = base[inside], radius[inside]
         polar, azimuth = polar[inside], azimuth[inside]
+        if multiplicity is not None:
+            multiplicity = multiplicity[inside]
     # Continuous coordinates in bin units, bin centres at integers 0 .. n - 1.
     u_r = radius * np.float32(num_r / radius_m) - np.float32(0.5)
     u_lat = polar * np.float32(num_lat / math.pi) - np.float32(0.5)
@@ -161,7 +224,7 @@ def _voxel_entries(
         i_r = np.clip(np.floor(u_r + 0.5).astype(np.int32), 0, num_r - 1)
         i_lat = np.clip(np.floor(u_lat + 0.5).astype(np.int32), 0, num_lat - 1)
         i_lon = np.floor(u_lon + 0.5).astype(np.int32) % num_lon
-        return base + ((i_r * num_lat + i_lat) * num_lon + i_lon), None
+        return base + ((i_r * num_lat + i_lat) * num_lon + i_lon), multiplicity
 
     r0, r1, wr0, wr1 = _clamped_pair(u_r, num_r)
     t0, t1, wt0, wt1 = _clamped_pair(u_lat, num_lat)
@@ -178,6 +241,8 @@ def _voxel_entries(
         for i_lat, w_lat in ((t0, wt0), (t1, wt1)):
             row = base + (i_r * num_lat + i_lat) * num_lon  # (M,)
             w_rt = w_r * w_lat
+            if multiplicity is not None:
+                w_rt = w_rt * multiplicity
             for i_lon, w_lon in ((l0, wl0), (l1, wl1)):
                 np.add(row, i_lon, out=flat[corner])
                 np.multiply(w_rt, w_lon, out=weight[corner])

@@ -8,7 +8,7 @@ from scipy.spatial.distance import pdist
 
 from vrhcf_core.config import KeypointConfig
 from vrhcf_core.keypoints import keypoint_count, keypoints_from_config, sample_keypoints
-from vrhcf_core.patches import extract_patches
+from vrhcf_core.patches import extract_patch_set, extract_patches
 from vrhcf_core.preprocess import InputError
 
 
@@ -178,5 +178,48 @@ def test_center_without_neighbours_gives_an_all_zero_patch():
 def test_patch_arguments_are_validated(kwargs, fragment):
     with pytest.raises(InputError, match=fragment):
         extract_patches(np.zeros((4, 3)), np.zeros((1, 3)), **kwargs)
+    with pytest.raises(InputError, match=fragment):
+        extract_patch_set(np.zeros((4, 3)), np.zeros((1, 3)), **kwargs)
     with pytest.raises(InputError, match='centers'):
         extract_patches(np.zeros((4, 3)), np.zeros((1, 2)), radius_m=0.1, num_points=4)
+
+
+def test_a_point_at_exactly_the_radius_is_a_neighbour():
+    points = np.array([[0, 0, 0], [0.25, 0, 0], [0.5, 0, 0], [0, 0.5, 0], [0.5001, 0, 0]],
+                      dtype=np.float32)
+    _, counts = extract_patches(points, points[:1], radius_m=0.5, num_points=8)
+    assert counts[0] == 4  # all but the one at 0.5001 m
+
+
+# ---- the weighted layout (PatchSet) ----------------------------------------------------------
+
+def test_patch_set_holds_the_dense_patches_distinct_points_with_their_multiplicity(rng):
+    points = _surface(rng, 20000)
+    centers = points[sample_keypoints(points, 120, method='random', rng=2)]
+    centers = np.concatenate([centers, [[9.0, 9.0, 9.0]]]).astype(np.float32)  # no neighbour
+    for radius, num_points in ((0.03, 64), (0.15, 128), (0.3, 64)):  # short, mixed, full lists
+        dense, counts = extract_patches(points, centers, radius_m=radius,
+                                        num_points=num_points, rng=7)
+        patch_set = extract_patch_set(points, centers, radius_m=radius, num_points=num_points,
+                                      rng=7)
+        np.testing.assert_array_equal(patch_set.counts, counts)
+        assert patch_set.points.dtype == np.float32 and patch_set.weights.dtype == np.float32
+        np.testing.assert_array_equal(np.diff(patch_set.offsets), np.bincount(
+            patch_set.patch, minlength=len(centers)))
+        np.testing.assert_allclose(patch_set.segment_sum(patch_set.weights), num_points)
+        for k in range(len(centers)):
+            entries = slice(patch_set.offsets[k], patch_set.offsets[k + 1])
+            np.testing.assert_array_equal(patch_set.points[entries][-1], 0.0)  # the center
+            expected = Counter(map(tuple, dense[k]))
+            got = Counter()
+            for row, weight in zip(map(tuple, patch_set.points[entries]),
+                                   patch_set.weights[entries]):
+                got[row] += int(weight)
+            assert got == expected, (radius, k)
+
+
+def test_patch_set_of_no_centers_is_empty():
+    patch_set = extract_patch_set(np.zeros((4, 3)), np.zeros((0, 3)), radius_m=0.1,
+                                  num_points=4)
+    assert patch_set.num_patches == 0 and patch_set.points.shape == (0, 3)
+    assert patch_set.segment_sum(patch_set.weights).shape == (0,)

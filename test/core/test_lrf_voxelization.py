@@ -7,10 +7,10 @@ from scipy.spatial.transform import Rotation
 
 from vrhcf_core.config import PatchConfig, VoxelGridConfig
 from vrhcf_core.descriptors import describe_keypoints, grids_from_config
-from vrhcf_core.lrf import align_patches, compute_lrf
-from vrhcf_core.patches import extract_patches
+from vrhcf_core.lrf import align_patch_set, align_patches, compute_lrf, compute_lrf_set
+from vrhcf_core.patches import extract_patch_set, extract_patches
 from vrhcf_core.preprocess import InputError
-from vrhcf_core.voxelization import normalize_grid, spherical_voxelize
+from vrhcf_core.voxelization import normalize_grid, spherical_voxelize, spherical_voxelize_set
 
 RADIUS_M = 0.3
 GRID = {'num_radial': 12, 'num_latitude': 9, 'num_longitude': 24}
@@ -367,3 +367,48 @@ def test_grids_from_config_unpacks_the_patch_and_voxel_grid_configs(rng):
     assert grids.grids.shape == (20, 3, 4, 8)  # (K, R, Lat, Lon)
     np.testing.assert_array_equal(grids.grids, expected.grids)
     np.testing.assert_allclose(grids.grids.sum(axis=(1, 2, 3)), 1.0, rtol=1e-5)  # sphere norm.
+
+
+# ---- the weighted layout gives the dense layout's frames and grids ----------------------------
+
+@pytest.mark.parametrize('soft', [True, False])
+def test_patch_set_frames_and_grids_equal_the_dense_ones(soft, rng):
+    cloud = _sample_rectangles(_room_scene(rng), 30000, rng, 0.003)
+    centers = cloud[rng.choice(cloud.shape[0], 400, replace=False)]
+    centers = np.concatenate([centers, [[50.0, 50.0, 50.0]]]).astype(np.float32)  # empty patch
+    # sparse enough that most lists are shorter than the patch and repeat in the dense layout
+    sparse = cloud[rng.choice(cloud.shape[0], 3000, replace=False)]
+    for points, num_points in ((sparse, 256), (cloud, 256), (sparse, 16)):
+        dense, counts = extract_patches(points, centers, radius_m=RADIUS_M,
+                                        num_points=num_points, rng=3)
+        patch_set = extract_patch_set(points, centers, radius_m=RADIUS_M,
+                                      num_points=num_points, rng=3)
+        frames = compute_lrf(dense, counts, radius_m=RADIUS_M)
+        set_frames = compute_lrf_set(patch_set, radius_m=RADIUS_M)
+        _assert_orthonormal_right_handed(set_frames)
+        # float rounding may tip a near-tie of the sign or x-axis rules: allow one patch in 200
+        differs = np.abs(set_frames - frames).max(axis=(1, 2)) > 1e-4
+        assert differs.mean() <= 0.005
+        np.testing.assert_array_equal(set_frames[-1], np.eye(3))  # the empty patch
+        grid = spherical_voxelize(align_patches(dense, frames), counts, radius_m=RADIUS_M,
+                                  soft=soft, **GRID)
+        set_grid = spherical_voxelize_set(align_patch_set(patch_set, frames), patch_set,
+                                          radius_m=RADIUS_M, soft=soft, **GRID)
+        np.testing.assert_allclose(set_grid, grid, atol=2e-3)  # the same frames: same grids
+        np.testing.assert_array_equal(set_grid[-1], 0.0)
+        assert grid.sum() > 0
+        np.testing.assert_allclose(set_grid.sum(axis=(1, 2, 3))[:-1],
+                                   grid.sum(axis=(1, 2, 3))[:-1], rtol=1e-5)
+
+
+def test_patch_set_stages_validate_their_arguments(rng):
+    cloud = _sample_rectangles(_room_scene(rng), 5000, rng, 0.003)
+    patch_set = extract_patch_set(cloud, cloud[:5], radius_m=RADIUS_M, num_points=32, rng=0)
+    with pytest.raises(InputError, match='radius_m'):
+        compute_lrf_set(patch_set, radius_m=0.0)
+    with pytest.raises(InputError, match='view_vectors'):
+        compute_lrf_set(patch_set, radius_m=RADIUS_M, view_vectors=np.zeros((4, 3)))
+    with pytest.raises(InputError, match='lrf'):
+        align_patch_set(patch_set, np.zeros((4, 3, 3)))
+    with pytest.raises(InputError, match='local_points'):
+        spherical_voxelize_set(np.zeros((3, 3)), patch_set, radius_m=RADIUS_M, **GRID)
