@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from vrhcf_core.preprocess import InputError, RngLike, as_generator
 
@@ -59,25 +60,20 @@ def _neighbours(points: np.ndarray, centers: np.ndarray, radius_m: float,
     int64 (each list ascending, i.e. in random order of the original points) and the list
     lengths (K,) int64.
 
-    Open3D's fixed-radius search (a spatial hash, C++ threads) returns the lists as flat arrays:
-    3-4x faster here than `cKDTree.query_ball_point`, whose Python lists cost more than the
-    search. Its test is strict (d^2 < r^2 in float32), so the search radius is widened by one
-    part in 10^6 to keep points at distance r; each list is then sorted by index.
+    `cKDTree.sparse_distance_matrix` between a tree of the centers and one of the cloud returns
+    every (center, point) pair within the radius as flat arrays: with one sort of the pairs
+    that is 2-3x faster here than `query_ball_point`, whose Python lists cost more than the
+    search. (Open3D's fixed-radius search is as fast, but importing Open3D's core adds 160 MB
+    to a process that does not otherwise load it, such as the ROS node.)
     """
-    import open3d as o3d
-
     order = as_generator(rng).permutation(points.shape[0])  # (N,) random rank of every point
     shuffled = points[order]  # (N, 3)
-    search_radius = radius_m * (1.0 + 1e-6)
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(shuffled))
-    if not nns.fixed_radius_index(search_radius):
-        raise RuntimeError('open3d: building the fixed-radius index failed')
-    indices, _, splits = nns.fixed_radius_search(o3d.core.Tensor(centers), search_radius,
-                                                 sort=False)
-    counts = np.diff(splits.numpy().astype(np.int64))  # (K,)
-    # Sort every list by index with one sort of (list, index) keys (lists are contiguous).
-    keys = np.repeat(np.arange(centers.shape[0], dtype=np.int64), counts) << 32
-    keys |= indices.numpy().astype(np.int64)
+    within = cKDTree(centers).sparse_distance_matrix(cKDTree(shuffled), radius_m,
+                                                     output_type='ndarray')
+    counts = np.bincount(within['i'], minlength=centers.shape[0]).astype(np.int64)  # (K,)
+    # (center, point) keys in one sort: grouped by center, each list ascending.
+    keys = within['i'] << 32
+    keys |= within['j']
     keys.sort()
     keys &= 0xFFFFFFFF
     return shuffled, keys, counts
