@@ -16,6 +16,12 @@ of the `fast` grid):
 - float32: on CPUs with bf16 units (oneDNN, AVX512-BF16 / AMX) the convolutions run in bfloat16
   with channels-last activations, about 3x faster than the training network in float32, with
   descriptors within a cosine of 0.9999 of the float32 ones (`test/core/test_inference.py`).
+  Except the first layer: with one input channel oneDNN's bf16 kernel took twice as long as the
+  float32 one and returned a plain layout that the next layer reordered, so it runs in float32
+  and its output is converted once;
+- the final max over longitude (and latitude) was a reduction over a channels-last tensor, 7x
+  slower than the same max as a max-pool; it runs as one, in the twin's dtype (the max of
+  bf16 values converted to float32 equals the float32 max of the converted values).
 
 `fuse_for_inference(net, precision)` builds it; the weights are copied, so the training network
 is untouched. Precision 'auto' picks bf16 on a CPU that oneDNN runs bf16 on, float32 otherwise
@@ -94,6 +100,14 @@ class FusedInferenceNet(nn.Module):
         self.descriptor_dim = net.descriptor_dim
         self.input_transform = net.input_transform
         self.weights_3d, self.biases_3d = self._folded(net.blocks_3d, torch.channels_last_3d)
+        # bf16: the first layer (one input channel) runs in float32 on a plain layout; oneDNN's
+        # bf16 kernels take twice as long on a single channel and return a layout that the next
+        # layer reorders (see `forward`).
+        self.first_3d = None
+        if self.dtype != torch.float32 and net.blocks_3d[0].conv.in_channels == 1:
+            weight, bias = _fold(net.blocks_3d[0].conv, net.blocks_3d[0].norm)
+            self.first_3d = nn.ParameterList([nn.Parameter(weight, requires_grad=False),
+                                              nn.Parameter(bias, requires_grad=False)])
         self.pad_3d = len(net.blocks_3d)  # each 3D layer reaches one cell either way
         self.weights_2d, self.biases_2d = self._folded(net.blocks_2d, torch.channels_last)
         # per 2D layer: (dilation, latitude padding (before, after), ReLU after)
@@ -163,11 +177,19 @@ class FusedInferenceNet(nn.Module):
                 f'got {tuple(x.shape)}')
         if self.input_transform == 'sqrt':
             x = x.float().clamp_min(0.0).sqrt()
-        x = x.to(self.dtype).unsqueeze(1)  # (B, 1, R, Lat, Lon)
-        x = circular_pad_longitude(x, self.pad_3d, self.pad_3d)  # Lon + 2 * layers
-        if self.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last_3d)
-        for weight, bias in zip(self.weights_3d, self.biases_3d):
+        layers = list(zip(self.weights_3d, self.biases_3d))
+        if self.first_3d is not None:  # float32 first layer, then bf16 channels-last
+            x = circular_pad_longitude(x.float().unsqueeze(1), self.pad_3d, self.pad_3d)
+            x = self._conv(x, self.first_3d[0], self.first_3d[1], (0, 1, 0), (1, 1, 1), True)
+            # dtype first, then layout: half the time of one combined copy here
+            x = x.to(self.dtype).contiguous(memory_format=torch.channels_last_3d)
+            layers = layers[1:]
+        else:
+            x = x.to(self.dtype).unsqueeze(1)  # (B, 1, R, Lat, Lon)
+            x = circular_pad_longitude(x, self.pad_3d, self.pad_3d)  # Lon + 2 * layers
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last_3d)
+        for weight, bias in layers:
             x = self._conv(x, weight, bias, (0, 1, 0), (1, 1, 1), True)  # Lon shrinks by 2
         x = x.squeeze(2)  # (B, C, Lat, Lon)
         x = circular_pad_longitude(x, *self.pad_2d)
@@ -178,11 +200,13 @@ class FusedInferenceNet(nn.Module):
             if pad[0] != pad[1]:  # even kernel: zero latitude padding on one side more
                 x, pad = F.pad(x, (0, 0, *pad)), (0, 0)
             x = self._conv(x, weight, bias, (pad[0], 0), dilation, relu)
-        x = x.float()  # (B, D, Lat, Lon)
+        # (B, D, Lat, Lon): max over longitude (and latitude) as a max-pool in the twin's dtype,
+        # then float32 (identical to amax in float32; amax took 7x longer on channels-last bf16)
         if self.latitude_head is None:
-            x = x.amax(dim=(2, 3))
+            x = F.max_pool2d(x, kernel_size=tuple(x.shape[2:])).float().flatten(1)  # (B, D)
         else:
-            x = self.latitude_head(x.amax(dim=3).flatten(1))
+            x = F.max_pool2d(x, kernel_size=(1, x.shape[3])).float()[..., 0]  # (B, D, Lat)
+            x = self.latitude_head(x.flatten(1))
         return F.normalize(x, dim=1)
 
 
