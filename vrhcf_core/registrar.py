@@ -12,10 +12,12 @@ an exception; only unusable input (wrong shape, nothing finite) raises `InputErr
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor, wait
 import copy
 from dataclasses import dataclass, field, replace
 import logging
 from pathlib import Path
+import threading
 import time
 from typing import Optional, Union
 
@@ -56,6 +58,7 @@ ICP_MAX_POINTS = 10000  # ICP only polishes; a random subset is enough and bound
 
 
 SIDES = ('source', 'target')
+_POOL_LOCK = threading.Lock()  # creates the registrars' helper threads
 
 
 @dataclass
@@ -69,6 +72,7 @@ class CloudFeatures:
     sample: np.ndarray  # (S, 3) fixed subset of points that scores candidate poses
     timings: dict = field(default_factory=dict)  # seconds of preprocess .. descriptor
     _tree: Optional[cKDTree] = field(default=None, repr=False)
+    _grids: Optional[np.ndarray] = field(default=None, repr=False)  # network input, until run
 
     @property
     def tree(self) -> cKDTree:
@@ -183,6 +187,7 @@ class Registrar:
                                              batch_size=self.config.descriptor.batch_size,
                                              precision=self.config.descriptor.precision)
         self.confidence_model = _load_confidence(self.config)
+        self._pool: Optional[ThreadPoolExecutor] = None  # `register`'s helper thread
 
     @property
     def acceptance(self) -> AcceptanceConfig:
@@ -218,6 +223,7 @@ class Registrar:
         target = apply_transform(source, T).astype(np.float32)
         kp = self.config.keypoints
         capped = min(kp.num_keypoints, 3000)  # the fast cap; bounds the paper-size preset
+        self._helper()  # the copy below shares the helper thread
         warm = copy.copy(self)
         warm.config = replace(self.config, keypoints=replace(
             kp, num_keypoints=capped, min_keypoints=min(kp.min_keypoints, capped)))
@@ -231,6 +237,11 @@ class Registrar:
         others (a 10 Hz LiDAR against a 30 Hz camera) computes it once and passes it to
         `register_features`.
         """
+        return self._finish(self._prepare(points, side))
+
+    def _prepare(self, points: np.ndarray, side: str) -> CloudFeatures:
+        """`describe` up to the network: the features with `descriptors` None and the network
+        input kept in `_grids` (the geometric stages are numpy on one core; see `register`)."""
         if side not in SIDES:
             raise ValueError(f'side: must be one of {SIDES}, got {side!r}')
         cfg = self.config
@@ -249,16 +260,49 @@ class Registrar:
         idx = keypoints_from_config(cloud, cfg.keypoints, rng=rng)
         keypoints = cloud[idx]  # (K, 3)
         timings['keypoints'] = time.perf_counter() - start
-        descriptors = self._describe(cloud, keypoints, rng, timings)  # (K, D)
+        descriptors, grids = self._describe(cloud, keypoints, rng, timings)  # (K, D) or None
         sample = _cap(cloud, FITNESS_SAMPLE, rng)  # (<= FITNESS_SAMPLE, 3) scores every pose
-        return CloudFeatures(side, cloud, keypoints, descriptors, sample, timings)
+        return CloudFeatures(side, cloud, keypoints, descriptors, sample, timings, _grids=grids)
+
+    def _finish(self, features: CloudFeatures) -> CloudFeatures:
+        """Run the network on the grids `_prepare` left (nothing to do when it computed the
+        descriptors itself)."""
+        grids = features._grids
+        if grids is not None:
+            start = time.perf_counter()
+            features.descriptors = self.extractor(grids)  # (K, D)
+            features.timings['descriptor'] = (features.timings.get('descriptor', 0.0)
+                                              + time.perf_counter() - start)
+            features._grids = None
+        return features
 
     def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
-        """Estimate T_target_source for source (N, 3) and target (M, 3) clouds in metres."""
+        """Estimate T_target_source for source (N, 3) and target (M, 3) clouds in metres.
+
+        The two clouds' geometric stages (preprocessing to spherical grids: numpy, one core)
+        run at once, the target's in a helper thread; the network then describes each side
+        with torch's threads. Each side draws from its own random stream, so the result is the
+        same as `register_features(describe(source), describe(target))`.
+        """
         start_total = time.perf_counter()
-        return self.register_features(self.describe(source, side='source'),
-                                      self.describe(target, side='target'),
-                                      start_time=start_total)
+        target_job = self._helper().submit(self._prepare, target, 'target')
+        try:
+            source_features = self._prepare(source, 'source')
+        except BaseException:
+            wait([target_job])  # the source's error wins, as when the sides ran in turn
+            raise
+        target_features = target_job.result()  # raises the target's error, if any
+        return self.register_features(self._finish(source_features),
+                                      self._finish(target_features), start_time=start_total)
+
+    def _helper(self) -> ThreadPoolExecutor:
+        """The thread that prepares the target side in `register`, started on first use."""
+        if self._pool is None:
+            with _POOL_LOCK:
+                if self._pool is None:
+                    self._pool = ThreadPoolExecutor(max_workers=1,
+                                                    thread_name_prefix='vrhcf-describe')
+        return self._pool
 
     def register_features(self, source: CloudFeatures, target: CloudFeatures, *,
                           start_time: Optional[float] = None) -> RegistrationResult:
@@ -365,20 +409,19 @@ class Registrar:
         return int(inlier_mask(corr_source[rest], corr_target[rest], rival,
                                threshold_m=threshold).sum())
 
-    def _describe(self, points, centers, rng, timings) -> np.ndarray:
+    def _describe(self, points, centers, rng,
+                  timings) -> tuple[Optional[np.ndarray], Optional[np.ndarray]]:
+        """(descriptors, None), or (None, grids) where the network is still to run on them."""
         vg, pc = self.config.voxel_grid, self.config.patches
         if self.config.descriptor.kind == 'fpfh':  # the 'w/o SV' ablation: a point descriptor
             start = time.perf_counter()
             descriptors = describe_fpfh(points, centers, radius_m=pc.radius_m)
             timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
-            return descriptors
+            return descriptors, None
         spherical = grids_from_config(points, centers, pc, vg, rng=rng)
         for key, value in spherical.timings.items():
             timings[key] = timings.get(key, 0.0) + value
-        start = time.perf_counter()
-        descriptors = self.extractor(spherical.grids)
-        timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
-        return descriptors
+        return None, spherical.grids
 
     def _estimate_pose(self, source: np.ndarray, target: np.ndarray,
                        weights: np.ndarray) -> tuple[np.ndarray, str]:

@@ -72,6 +72,27 @@ def test_unusable_input_raises_input_error_naming_the_cloud():
         registrar.register(good, np.zeros((10, 2)))
 
 
+def test_register_prepares_both_sides_at_once_with_the_result_of_the_sides_in_turn():
+    rng = np.random.default_rng(5)
+    source = kinect_office()
+    target, _ = perturbed_copy(source, rng)
+    registrar = Registrar(RegistrationConfig.preset('fast'))
+    together = registrar.register(source, target)  # the target prepared in the helper thread
+    in_turn = registrar.register_features(registrar.describe(source, side='source'),
+                                          registrar.describe(target, side='target'))
+    np.testing.assert_array_equal(together.transformation, in_turn.transformation)
+    np.testing.assert_array_equal(together.correspondences, in_turn.correspondences)
+    assert together.confidence == in_turn.confidence
+
+
+def test_when_both_clouds_are_unusable_the_source_error_is_raised():
+    registrar = Registrar(RegistrationConfig.preset('handcrafted'))
+    with pytest.raises(InputError, match='source'):
+        registrar.register(np.full((10, 3), np.nan), np.zeros((10, 2)))
+    good = np.random.default_rng(0).uniform(-1, 1, (500, 3))
+    assert registrar.register(good, good).transformation.shape == (4, 4)  # helper still works
+
+
 def test_too_few_points_is_a_non_converged_result_not_an_exception():
     registrar = Registrar(RegistrationConfig.preset('handcrafted'))
     rng = np.random.default_rng(0)
