@@ -48,6 +48,20 @@ def _check_patches(patches: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(patches, dtype=np.float32)
 
 
+def _check_frame_options(radius_m, view_vectors,
+                         num_patches: int) -> tuple[float, np.ndarray | None]:
+    radius_m = float(radius_m)
+    if not np.isfinite(radius_m) or radius_m <= 0.0:
+        raise InputError(f'radius_m must be finite and > 0, got {radius_m}')
+    if view_vectors is not None:
+        view_vectors = np.asarray(view_vectors, dtype=np.float64)
+        if view_vectors.shape != (num_patches, 3):
+            raise InputError(
+                f'view_vectors must have shape ({num_patches}, 3), got {view_vectors.shape}'
+            )
+    return radius_m, view_vectors
+
+
 def compute_lrf(
     patches: np.ndarray,
     counts: np.ndarray | None,
@@ -72,19 +86,11 @@ def compute_lrf(
     """
     patches = _check_patches(patches)
     num_patches = patches.shape[0]
-    radius_m = float(radius_m)
-    if not np.isfinite(radius_m) or radius_m <= 0.0:
-        raise InputError(f'radius_m must be finite and > 0, got {radius_m}')
+    radius_m, view_vectors = _check_frame_options(radius_m, view_vectors, num_patches)
     if counts is not None:
         counts = np.asarray(counts).reshape(-1)
         if counts.shape[0] != num_patches:
             raise InputError(f'counts must have shape ({num_patches},), got {counts.shape}')
-    if view_vectors is not None:
-        view_vectors = np.asarray(view_vectors, dtype=np.float64)
-        if view_vectors.shape != (num_patches, 3):
-            raise InputError(
-                f'view_vectors must have shape ({num_patches}, 3), got {view_vectors.shape}'
-            )
     if num_patches == 0:
         return np.zeros((0, 3, 3), np.float32)
 
@@ -100,16 +106,8 @@ def compute_lrf_set(patch_set: PatchSet, *, radius_m: float,
                     view_vectors: np.ndarray | None = None) -> np.ndarray:
     """`compute_lrf` of the dense patches a `PatchSet` stands for (the same frames, to float
     rounding), from its distinct points and their multiplicities. Returns (K, 3, 3) float32."""
-    radius_m = float(radius_m)
-    if not np.isfinite(radius_m) or radius_m <= 0.0:
-        raise InputError(f'radius_m must be finite and > 0, got {radius_m}')
     num_patches = patch_set.num_patches
-    if view_vectors is not None:
-        view_vectors = np.asarray(view_vectors, dtype=np.float64)
-        if view_vectors.shape != (num_patches, 3):
-            raise InputError(
-                f'view_vectors must have shape ({num_patches}, 3), got {view_vectors.shape}'
-            )
+    radius_m, view_vectors = _check_frame_options(radius_m, view_vectors, num_patches)
     if num_patches == 0:
         return np.zeros((0, 3, 3), np.float32)
     return _frames(patch_set.points, patch_set.weights, patch_set.patch, patch_set.offsets,

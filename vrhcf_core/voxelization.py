@@ -66,6 +66,15 @@ def _check_bins(value: int, name: str) -> int:
     return int(value)
 
 
+def _check_grid(radius_m, num_radial, num_latitude,
+                num_longitude) -> tuple[float, int, int, int]:
+    radius_m = float(radius_m)
+    if not math.isfinite(radius_m) or radius_m <= 0.0:
+        raise InputError(f'radius_m must be finite and > 0, got {radius_m}')
+    return (radius_m, _check_bins(num_radial, 'num_radial'),
+            _check_bins(num_latitude, 'num_latitude'), _check_bins(num_longitude, 'num_longitude'))
+
+
 def _spherical_coordinates(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(M, 3) local xyz -> radius (M,), polar angle from +z in [0, pi] (M,), atan2(y, x) (M,)."""
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
@@ -114,12 +123,8 @@ def spherical_voxelize(
     local_patches = np.asarray(local_patches)
     if local_patches.ndim != 3 or local_patches.shape[2] != 3:
         raise InputError(f'local_patches must have shape (K, P, 3), got {local_patches.shape}')
-    radius_m = float(radius_m)
-    if not math.isfinite(radius_m) or radius_m <= 0.0:
-        raise InputError(f'radius_m must be finite and > 0, got {radius_m}')
-    num_r = _check_bins(num_radial, 'num_radial')
-    num_lat = _check_bins(num_latitude, 'num_latitude')
-    num_lon = _check_bins(num_longitude, 'num_longitude')
+    radius_m, num_r, num_lat, num_lon = _check_grid(radius_m, num_radial, num_latitude,
+                                                    num_longitude)
     num_patches, num_slots = local_patches.shape[:2]
     if counts is not None:
         counts = np.asarray(counts).reshape(-1)
@@ -167,12 +172,8 @@ def spherical_voxelize_set(
     if local_points.shape != patch_set.points.shape:
         raise InputError(f'local_points must have shape {patch_set.points.shape}, got '
                          f'{local_points.shape}')
-    radius_m = float(radius_m)
-    if not math.isfinite(radius_m) or radius_m <= 0.0:
-        raise InputError(f'radius_m must be finite and > 0, got {radius_m}')
-    num_r = _check_bins(num_radial, 'num_radial')
-    num_lat = _check_bins(num_latitude, 'num_latitude')
-    num_lon = _check_bins(num_longitude, 'num_longitude')
+    radius_m, num_r, num_lat, num_lon = _check_grid(radius_m, num_radial, num_latitude,
+                                                    num_longitude)
     num_patches = patch_set.num_patches
     cells = num_r * num_lat * num_lon
     grid = np.zeros((num_patches, cells), dtype=np.float32)  # (K, R * Lat * Lon)
