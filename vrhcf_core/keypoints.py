@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from vrhcf_core.config import KEYPOINT_METHODS, KeypointConfig
-from vrhcf_core.preprocess import InputError, RngLike, as_generator
+from vrhcf_core.preprocess import InputError, RngLike, as_generator, occupied_voxels
 
 __all__ = ['KEYPOINT_METHODS', 'keypoint_count', 'keypoints_from_config', 'sample_keypoints']
 
@@ -91,7 +91,7 @@ def keypoint_count(points: np.ndarray, *, num_keypoints: int, spacing_m: float =
     (`KeypointConfig` says why)."""
     if spacing_m <= 0.0:
         return num_keypoints
-    occupied = len(np.unique(np.floor(points / spacing_m).astype(np.int64), axis=0))
+    occupied = occupied_voxels(points, spacing_m)
     return int(np.clip(occupied, min_keypoints, num_keypoints))
 
 

@@ -90,6 +90,8 @@ def sanitize_points(points: Any, *, name: str = 'points') -> np.ndarray:
         raise InputError(f'{name}: has zero points')
     with np.errstate(over='ignore', invalid='ignore'):
         xyz = array[:, :3].astype(np.float32)  # (N, 3)
+    if np.isfinite(xyz.sum(dtype=np.float64)):  # every coordinate finite (the usual case)
+        return np.ascontiguousarray(xyz)
     finite = np.isfinite(xyz).all(axis=1)
     if not finite.any():
         raise InputError(f'{name}: none of its {array.shape[0]} points has finite x, y, z')
@@ -119,16 +121,44 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     return centroids.astype(np.float32)
 
 
+def _voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Voxel key of each point: (N,) int64 in the voxels' lexicographic order, or (N, 3) int64
+    rows for a huge extent (astronomic coordinates, tiny voxels) whose flat keys would
+    overflow. A 1-D unique is 5x faster than a row-wise one."""
+    # Column by column: numpy's axis-0 reductions over an (N, 3) array took 5x longer.
+    columns = []
+    for axis in range(3):
+        column = np.floor(points[:, axis] / voxel_size_m).astype(np.int64)  # (N,)
+        column -= column.min()
+        columns.append(column)
+    dims = [int(column.max()) + 1 for column in columns]
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
+        flat = columns[0] * dims[1]
+        flat += columns[1]
+        flat *= dims[2]
+        flat += columns[2]
+        return flat  # (N,)
+    return np.stack(columns, axis=1)
+
+
+def occupied_voxels(points: np.ndarray, voxel_size_m: float) -> int:
+    """Number of occupied voxels of edge `voxel_size_m` among `points` (N, 3)."""
+    if len(points) == 0:
+        return 0
+    keys = _voxel_keys(points, voxel_size_m)
+    return int(len(np.unique(keys, axis=0 if keys.ndim == 2 else None)))
+
+
 def _voxel_inverse(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray, int]:
     """(N,) voxel index of each point, voxels numbered in ascending key order, and M."""
-    keys = np.floor(points / voxel_size_m).astype(np.int64)  # (N, 3)
-    keys -= keys.min(axis=0)
-    dims = keys.max(axis=0) + 1
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
-        flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]  # (N,)
-        _, inverse = np.unique(flat, return_inverse=True)
-    else:  # a huge extent (astronomic coordinates, tiny voxels): row-wise unique
-        _, inverse = np.unique(keys, axis=0, return_inverse=True)
+    keys = _voxel_keys(points, voxel_size_m)
+    if keys.ndim == 1 and int(keys.max()) < 4 * len(keys):
+        # A compact grid (a room, a camera view): rank the occupied cells by a count over the
+        # grid instead of a sort, 4x faster; the same numbering.
+        occupied = np.bincount(keys) > 0
+        rank = np.cumsum(occupied) - 1
+        return rank[keys], int(rank[-1]) + 1
+    _, inverse = np.unique(keys, axis=0 if keys.ndim == 2 else None, return_inverse=True)
     inverse = inverse.reshape(-1)
     return inverse, int(inverse.max()) + 1
 

@@ -106,6 +106,29 @@ def test_voxel_downsampling_property(seed, n, voxel, offset):
     assert (out >= points.min(axis=0) - slack).all() and (out <= points.max(axis=0) + slack).all()
 
 
+@pytest.mark.parametrize('scale, voxel', [(4.0, 0.05), (4.0, 0.5), (3000.0, 0.01)])
+def test_voxel_downsampling_equals_the_per_voxel_mean_on_compact_and_sparse_grids(scale, voxel):
+    # 5000 points in a 4 m cube at 0.5 m fill a compact grid (cells counted); at 5 cm, or over
+    # 3 km at 1 cm, the grid has more cells than 4 x the points (cells sorted); either way the
+    # result is every occupied voxel's mean, in ascending voxel order
+    points = _cloud(np.random.default_rng(3), 5000, scale)
+    keys = np.floor(points / voxel).astype(np.int64)
+    unique, inverse = np.unique(keys, axis=0, return_inverse=True)
+    expected = np.stack([np.bincount(inverse.ravel(), weights=points[:, i].astype(np.float64))
+                         for i in range(3)], axis=1) / np.bincount(inverse.ravel())[:, None]
+    out = voxel_downsample(points, voxel)
+    np.testing.assert_allclose(out, expected.astype(np.float32), rtol=1e-6, atol=1e-6)
+
+
+def test_sanitize_keeps_finite_rows_and_copies_clean_input(rng):
+    points = _cloud(rng, 100)
+    clean = sanitize_points(points)
+    np.testing.assert_array_equal(clean, points)
+    assert not np.shares_memory(clean, points)  # the caller's array is never handed on
+    points[[3, 7], [0, 2]] = [np.nan, np.inf]
+    np.testing.assert_array_equal(sanitize_points(points), np.delete(points, [3, 7], axis=0))
+
+
 # ---- range, crop, cap ------------------------------------------------------------------------
 
 def test_range_limits_keep_points_between_min_and_max_distance(rng):
