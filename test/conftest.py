@@ -12,6 +12,8 @@ import pytest
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(1, 100)))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+# As vrhcf_core/__init__.py sets it, for tests that run torch before importing vrhcf_core.
+os.environ.setdefault('MKL_CBWR', 'AUTO,STRICT')
 
 # Test doubles and ROS helpers shared by the layers (core/, adapters/, ros/) live in support/.
 sys.path.insert(0, str(Path(__file__).resolve().parent / 'support'))

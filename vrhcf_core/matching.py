@@ -94,7 +94,7 @@ def _scg(
         if best_val.numel() > top_k:
             best_val, keep = best_val.topk(top_k)
             best_flat = best_flat[keep]
-    order = torch.argsort(best_val, descending=True)
+    order = torch.argsort(best_val, descending=True, stable=True)  # ties in a fixed order
     best_val, best_flat = best_val[order], best_flat[order]
     return best_flat // num_target, best_flat % num_target, best_val.exp()
 

@@ -155,9 +155,11 @@ def _voxel_inverse(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray,
     if keys.ndim == 1 and int(keys.max()) < 4 * len(keys):
         # A compact grid (a room, a camera view): rank the occupied cells by a count over the
         # grid instead of a sort, 4x faster; the same numbering.
-        occupied = np.bincount(keys) > 0
-        rank = np.cumsum(occupied) - 1
-        return rank[keys], int(rank[-1]) + 1
+        occupied = np.zeros(int(keys.max()) + 1, dtype=bool)
+        occupied[keys] = True
+        rank = np.cumsum(occupied, dtype=np.int64 if len(keys) >= 2**31 else np.int32)
+        rank -= 1
+        return rank[keys].astype(np.intp), int(rank[-1]) + 1
     _, inverse = np.unique(keys, axis=0 if keys.ndim == 2 else None, return_inverse=True)
     inverse = inverse.reshape(-1)
     return inverse, int(inverse.max()) + 1

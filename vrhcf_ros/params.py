@@ -126,8 +126,9 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
               'memory); false: one worker thread, one pair at a time.', read_only=True),
     ParamSpec('feature_threads', 2,
               "Threads describing a pair's two clouds: 2 = source and target at once, 1 = one "
-              'after the other (less peak memory). benchmarks/bench_node.py on 2 cores with '
-              'max_keypoints 1000: latency p95 1.62 s with 2, 2.30 s with 1.', read_only=True,
+              'after the other (less peak memory). When this default was chosen, '
+              'benchmarks/bench_node.py on 2 cores with max_keypoints 1000 gave a 30 % lower '
+              'latency p95 with 2 than with 1.', read_only=True,
               min_value=1, max_value=2),
     # The acceptance: these configure the library's AcceptanceConfig (Registrar.set_acceptance),
     # the one gate (vrhcf_core.scoring.judge); the node does not judge quality again.
@@ -381,13 +382,20 @@ def acceptance_config(values: Mapping[str, Any], base: AcceptanceConfig) -> Acce
     return replace(base, **{name: values[name] for name in ACCEPTANCE_FIELDS})
 
 
+NODE_DESCRIPTOR_BATCH = 128  # patches per network call in the node (the preset: 256)
+
+
 def registration_config(values: Mapping[str, Any], base: Any) -> Any:
     """The RegistrationConfig ``base`` with seed, keypoint budget, acceptance and per-sensor
     preprocessing from ``values``."""
     keypoints = base.keypoints
     if int(values.get('max_keypoints', 0)) > 0:
         keypoints = replace(keypoints, num_keypoints=int(values['max_keypoints']))
-    return replace(base, seed=int(values['seed']), keypoints=keypoints,
+    # The node describes two clouds at once: half the network batch halves the activations
+    # each holds (peak RSS of 10 registrations 403 -> 380 MB in one process, same speed).
+    descriptor = replace(base.descriptor,
+                         batch_size=min(base.descriptor.batch_size, NODE_DESCRIPTOR_BATCH))
+    return replace(base, seed=int(values['seed']), keypoints=keypoints, descriptor=descriptor,
                    acceptance=acceptance_config(values, base.acceptance),
                    source_preprocess=preprocess_config(values, 'source', base.source_preprocess),
                    target_preprocess=preprocess_config(values, 'target', base.target_preprocess))
