@@ -235,6 +235,7 @@ def preprocess_cloud(
     crop_max: Any = None,
     max_points: int = 0,
     rng: RngLike = None,
+    name: str = 'points',
 ) -> np.ndarray:
     """Sanitize a cloud and apply range limits, crop box, voxel downsampling and a point cap.
 
@@ -248,6 +249,7 @@ def preprocess_cloud(
         max_points: hard cap on the output size by uniform random choice without replacement
             (input order kept); 0 disables it.
         rng: numpy Generator, int seed or None (seed 0): used only by the cap.
+        name: what the errors about `points` call the cloud (a registrar passes its side).
 
     Returns:
         (M, 3) float32, 1 <= M.
@@ -276,7 +278,7 @@ def preprocess_cloud(
     if max_points < 0:
         raise InputError(f'max_points must be >= 0 (0 disables it), got {max_points}')
 
-    xyz = sanitize_points(points, name='points')  # (N, 3)
+    xyz = sanitize_points(points, name=name)  # (N, 3); errors name the cloud `name`
     num_finite = xyz.shape[0]
     keep = None
     if min_range_m > 0.0 or math.isfinite(max_range_m):

@@ -36,7 +36,7 @@ from vrhcf_core.keypoints import keypoints_from_config
 from vrhcf_core.matching import match_from_config
 from vrhcf_core.network import network_for
 from vrhcf_core.pose import pose_from_config, refine_icp, weighted_svd
-from vrhcf_core.preprocess import InputError, preprocess_cloud, sanitize_points
+from vrhcf_core.preprocess import InputError, preprocess_cloud
 from vrhcf_core.scoring import (
     ConfidenceModel,
     Evidence,
@@ -248,9 +248,8 @@ class Registrar:
         rng = np.random.default_rng([cfg.seed, SIDES.index(side)])  # one stream per side
         timings: dict[str, float] = {}
         start = time.perf_counter()
-        raw = sanitize_points(points, name=side)
         preprocess = cfg.source_preprocess if side == 'source' else cfg.target_preprocess
-        cloud = _preprocess(raw, preprocess, rng)  # (N', 3)
+        cloud = _preprocess(points, preprocess, rng, side)  # (N', 3), sanitized as `side`
         timings['preprocess'] = time.perf_counter() - start
         if len(cloud) < MIN_POINTS:
             empty = np.zeros((0, 3), np.float32)
@@ -460,10 +459,10 @@ class Registrar:
             transformation_before_refine=np.eye(4))
 
 
-def _preprocess(points: np.ndarray, cfg, rng) -> np.ndarray:
+def _preprocess(points: np.ndarray, cfg, rng, name: str) -> np.ndarray:
     return preprocess_cloud(points, voxel_size_m=cfg.voxel_size_m, min_range_m=cfg.min_range_m,
                             max_range_m=cfg.max_range_m, crop_min=cfg.crop_min,
-                            crop_max=cfg.crop_max, max_points=cfg.max_points, rng=rng)
+                            crop_max=cfg.crop_max, max_points=cfg.max_points, rng=rng, name=name)
 
 
 def _cap(points: np.ndarray, limit: int, rng) -> np.ndarray:
