@@ -97,9 +97,9 @@ def compute_lrf(
     num_slots = patches.shape[1]
     if num_slots == 0:  # no points at all: no geometry
         return np.tile(np.eye(3, dtype=np.float32), (num_patches, 1, 1))
-    patch = np.repeat(np.arange(num_patches, dtype=np.intp), num_slots)
-    offsets = np.arange(num_patches + 1, dtype=np.intp) * num_slots
-    return _frames(patches.reshape(-1, 3), None, patch, offsets, counts, radius_m, view_vectors)
+    dense = PatchSet.from_dense(patches)
+    return _frames(dense.points, None, dense.patch, dense.offsets, counts, radius_m,
+                   view_vectors)
 
 
 def compute_lrf_set(patch_set: PatchSet, *, radius_m: float,

@@ -161,6 +161,18 @@ class PatchSet:
     def num_patches(self) -> int:
         return int(self.counts.shape[0])
 
+    @classmethod
+    def from_dense(cls, patches: np.ndarray, counts: np.ndarray | None = None) -> 'PatchSet':
+        """The dense (K, P, 3) patches as they are (every slot an entry of weight 1), so the
+        weighted stages also serve the dense layout; `counts` None counts every patch as
+        non-empty."""
+        num_patches, num_slots = patches.shape[:2]
+        return cls(patches.reshape(-1, 3), np.ones(num_patches * num_slots, np.float32),
+                   np.repeat(np.arange(num_patches, dtype=np.intp), num_slots),
+                   np.arange(num_patches + 1, dtype=np.intp) * num_slots,
+                   (np.full(num_patches, num_slots, np.int64) if counts is None
+                    else np.asarray(counts).reshape(-1)), int(num_slots))
+
     def segment_sum(self, values: np.ndarray) -> np.ndarray:
         """Per-patch sums (K, ...) of per-entry `values` (T, ...); every patch has an entry."""
         if self.num_patches == 0:

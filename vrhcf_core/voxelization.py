@@ -123,28 +123,19 @@ def spherical_voxelize(
     local_patches = np.asarray(local_patches)
     if local_patches.ndim != 3 or local_patches.shape[2] != 3:
         raise InputError(f'local_patches must have shape (K, P, 3), got {local_patches.shape}')
-    radius_m, num_r, num_lat, num_lon = _check_grid(radius_m, num_radial, num_latitude,
-                                                    num_longitude)
-    num_patches, num_slots = local_patches.shape[:2]
+    num_patches = local_patches.shape[0]
     if counts is not None:
         counts = np.asarray(counts).reshape(-1)
         if counts.shape[0] != num_patches:
             raise InputError(f'counts must have shape ({num_patches},), got {counts.shape}')
-
-    cells = num_r * num_lat * num_lon
-    grid = np.zeros((num_patches, cells), dtype=np.float32)  # (K, R * Lat * Lon)
-    patches_per_chunk = max(1, _CHUNK_POINTS // max(num_slots, 1))
-    for first in range(0, num_patches, patches_per_chunk):
-        chunk = local_patches[first:first + patches_per_chunk]  # (C, P, 3)
-        patch = np.arange(first, first + chunk.shape[0], dtype=np.intp)
-        base = np.repeat(patch * cells, num_slots)  # (M,) into the flat grid
-        flat, weight = _voxel_entries(chunk.reshape(-1, 3), base, None, radius_m, num_r,
-                                      num_lat, num_lon, soft)
-        _accumulate(grid, flat, weight)
-    grid = grid.reshape(num_patches, num_r, num_lat, num_lon)
-    if counts is not None:
-        grid[counts == 0] = 0.0
-    return grid
+    if local_patches.shape[1] == 0:  # no slots: empty grids
+        _, num_r, num_lat, num_lon = _check_grid(radius_m, num_radial, num_latitude,
+                                                 num_longitude)
+        return np.zeros((num_patches, num_r, num_lat, num_lon), np.float32)
+    dense = PatchSet.from_dense(local_patches.astype(np.float32, copy=False), counts)
+    return spherical_voxelize_set(dense.points, dense, radius_m=radius_m,
+                                  num_radial=num_radial, num_latitude=num_latitude,
+                                  num_longitude=num_longitude, soft=soft)
 
 
 def spherical_voxelize_set(
@@ -187,24 +178,19 @@ def spherical_voxelize_set(
         base = patch_set.patch[entries] * cells  # (M,) into the flat grid
         flat, weight = _voxel_entries(local_points[entries], base, patch_set.weights[entries],
                                       radius_m, num_r, num_lat, num_lon, soft)
-        _accumulate(grid, flat, weight)
+        np.add.at(grid.reshape(-1), flat, weight)  # numpy 2: faster than bincount here
         first = last
     grid = grid.reshape(num_patches, num_r, num_lat, num_lon)
     grid[patch_set.counts == 0] = 0.0
     return grid
 
 
-def _accumulate(grid: np.ndarray, flat: np.ndarray, weight: np.ndarray | None) -> None:
-    """grid.flat[flat] += weight (1 each when None), repeated indices summed."""
-    np.add.at(grid.reshape(-1), flat, np.float32(1.0) if weight is None else weight)
-
-
 def _voxel_entries(
-    points: np.ndarray, base: np.ndarray, multiplicity: np.ndarray | None, radius_m: float,
+    points: np.ndarray, base: np.ndarray, multiplicity: np.ndarray, radius_m: float,
     num_r: int, num_lat: int, num_lon: int, soft: bool
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Flat voxel indices and weights of points (M, 3) whose grid starts at flat index `base`
-    (M,) (patch index x cells), each counted `multiplicity` (M,) times (None: once).
+    (M,) (patch index x cells), each counted `multiplicity` (M,) times.
 
     float32 throughout: bin coordinates need no more, and it halves the memory traffic.
     """
@@ -214,8 +200,7 @@ def _voxel_entries(
     if not inside.all():
         base, radius = base[inside], radius[inside]
         polar, azimuth = polar[inside], azimuth[inside]
-        if multiplicity is not None:
-            multiplicity = multiplicity[inside]
+        multiplicity = multiplicity[inside]
     # Continuous coordinates in bin units, bin centres at integers 0 .. n - 1.
     u_r = radius * np.float32(num_r / radius_m) - np.float32(0.5)
     u_lat = polar * np.float32(num_lat / math.pi) - np.float32(0.5)
@@ -242,8 +227,7 @@ def _voxel_entries(
         for i_lat, w_lat in ((t0, wt0), (t1, wt1)):
             row = base + (i_r * num_lat + i_lat) * num_lon  # (M,)
             w_rt = w_r * w_lat
-            if multiplicity is not None:
-                w_rt = w_rt * multiplicity
+            w_rt = w_rt * multiplicity
             for i_lon, w_lon in ((l0, wl0), (l1, wl1)):
                 np.add(row, i_lon, out=flat[corner])
                 np.multiply(w_rt, w_lon, out=weight[corner])
