@@ -1,7 +1,7 @@
 """The trained 3DCCN as an inference-only network: BatchNorm folded, padding hoisted, bf16 on CPU.
 
-`CylindricalConvNet` is the training network. At inference three things cost more than they
-need to on a CPU (measured by `benchmarks/bench_network.py --inference`, one thread, 3000 patches
+`CylindricalConvNet` is the training network. At inference these cost more than they need to
+on a CPU (measured by `benchmarks/bench_network.py --inference`, one thread, 3000 patches
 of the `fast` grid):
 
 - every layer wraps longitude by concatenation (a copy of the whole activation per layer, a
@@ -13,12 +13,21 @@ of the `fast` grid):
 - every ReLU is a pass of its own over the activations (a quarter of the bf16 time) — on CPU the
   twin runs each convolution and its ReLU as one oneDNN op, once a probe batch shows it agrees
   with the separate ops (`FusedInferenceNet.fuse_relu`);
-- float32: on CPUs with bf16 units (oneDNN, AVX512-BF16 / AMX) the convolutions run in bfloat16
-  with channels-last activations, about 3x faster than the training network in float32, with
-  descriptors within a cosine of 0.9999 of the float32 ones (`test/core/test_inference.py`).
-  Except the first layer: with one input channel oneDNN's bf16 kernel took twice as long as the
-  float32 one and returned a plain layout that the next layer reordered, so it runs in float32
-  and its output is converted once;
+- the 3D stage convolves (R, Lat, Lon) with radial kernels and no radial padding, so each output
+  shell sees a fixed window of input shells. The twin runs each 3D layer as a 2D convolution over
+  (Lat, Lon) whose channels are (shell, channel) pairs (`_radial_folded`): exactly the same sums,
+  the zeros of the block-banded weight included. oneDNN's 3D kernels were slow on these shapes
+  (one input channel in the first layer, five or three shells) and each layout change between
+  them was a copy; as 2D convolutions the input grid (B, R, Lat, Lon) is already the first
+  layer's input and the last layer's output (one shell) the 2D stage's. The whole bf16 twin went
+  from 0.058 to 0.043 ms per patch (one thread);
+- activations are channels-last (oneDNN's native layout: 0.17 against 0.24 ms per patch in
+  float32 for the folded network); on CPUs with bf16 units (oneDNN, AVX512-BF16 / AMX) the
+  convolutions run in bfloat16, 7x faster than the training network in float32, with
+  descriptors within a cosine of 0.9999 of the float32 ones (`test/core/test_inference.py`);
+- torch's float32 square root (the 'sqrt' input transform) took 20x longer on exact zeros than
+  on other values on this project's development CPU, and most voxels are empty; the twin clamps
+  to the smallest normal float instead of 0 (sqrt 1e-19, far below any activation's resolution);
 - the final max over longitude (and latitude) was a reduction over a channels-last tensor, 7x
   slower than the same max as a max-pool; it runs as one, in the twin's dtype (the max of
   bf16 values converted to float32 equals the float32 max of the converted values).
@@ -35,6 +44,8 @@ import torch.nn.functional as F
 
 from vrhcf_core.config import NETWORK_PRECISIONS
 from vrhcf_core.network import CylindricalConvNet, circular_pad_longitude
+
+_TINY = torch.finfo(torch.float32).tiny  # the 'sqrt' transform's floor (module doc)
 
 __all__ = ['FusedInferenceNet', 'NETWORK_PRECISIONS', 'bf16_supported', 'fuse_for_inference',
            'resolve_precision']
@@ -95,21 +106,12 @@ class FusedInferenceNet(nn.Module):
                              'running statistics); call net.eval() first')
         self.precision = precision
         self.dtype = torch.bfloat16 if precision == 'bf16' else torch.float32
-        self.channels_last = precision == 'bf16'
         self.grid = net.grid
         self.descriptor_dim = net.descriptor_dim
         self.input_transform = net.input_transform
-        self.weights_3d, self.biases_3d = self._folded(net.blocks_3d, torch.channels_last_3d)
-        # bf16: the first layer (one input channel) runs in float32 on a plain layout; oneDNN's
-        # bf16 kernels take twice as long on a single channel and return a layout that the next
-        # layer reorders (see `forward`).
-        self.first_3d = None
-        if self.dtype != torch.float32 and net.blocks_3d[0].conv.in_channels == 1:
-            weight, bias = _fold(net.blocks_3d[0].conv, net.blocks_3d[0].norm)
-            self.first_3d = nn.ParameterList([nn.Parameter(weight, requires_grad=False),
-                                              nn.Parameter(bias, requires_grad=False)])
+        self.weights_3d, self.biases_3d = self._radial_folded(net.blocks_3d, net.grid[0])
         self.pad_3d = len(net.blocks_3d)  # each 3D layer reaches one cell either way
-        self.weights_2d, self.biases_2d = self._folded(net.blocks_2d, torch.channels_last)
+        self.weights_2d, self.biases_2d = self._folded(net.blocks_2d)
         # per 2D layer: (dilation, latitude padding (before, after), ReLU after)
         self.layout_2d = [(tuple(block.conv.dilation), tuple(block.pad), block.relu)
                           for block in net.blocks_2d]
@@ -125,17 +127,42 @@ class FusedInferenceNet(nn.Module):
             for parameter in self.latitude_head.parameters():
                 parameter.requires_grad_(False)
 
-    def _folded(self, blocks: nn.ModuleList,
-                memory_format: torch.memory_format) -> tuple[nn.ParameterList, nn.ParameterList]:
-        """Frozen (weights, biases) of conv + BatchNorm blocks folded into single convolutions,
-        in this twin's dtype (and channels-last layout for bf16)."""
+    def _folded(self, blocks: nn.ModuleList) -> tuple[nn.ParameterList, nn.ParameterList]:
+        """Frozen (weights, biases) of 2D conv + BatchNorm blocks folded into single
+        convolutions, in this twin's dtype and channels-last layout."""
         weights, biases = [], []
         for block in blocks:
             weight, bias = _fold(block.conv, block.norm)
-            if self.channels_last:
-                weight = weight.contiguous(memory_format=memory_format)
+            weight = weight.contiguous(memory_format=torch.channels_last)
             weights.append(nn.Parameter(weight.to(self.dtype), requires_grad=False))
             biases.append(nn.Parameter(bias.to(self.dtype), requires_grad=False))
+        return nn.ParameterList(weights), nn.ParameterList(biases)
+
+    def _radial_folded(self, blocks: nn.ModuleList,
+                       num_radial: int) -> tuple[nn.ParameterList, nn.ParameterList]:
+        """The 3D blocks as 2D convolutions over (Lat, Lon) on (shell, channel) channels.
+
+        A 3D layer's weight (O, I, K, 3, 3) over R_in shells (no radial padding, stride 1) gives
+        R_out = R_in - K + 1 output shells; as a 2D weight (R_out * O, R_in * I, 3, 3) entry
+        [r * O + o, (r + k) * I + i] is [o, i, k] and every other entry 0. Input channel r * I + i
+        is shell r of channel i, so the grid (B, R, Lat, Lon) is the first layer's input as it is.
+        """
+        weights, biases = [], []
+        for block in blocks:
+            weight, bias = _fold(block.conv, block.norm)  # (O, I, K, 3, 3), (O,)
+            out_channels, in_channels, kernel = weight.shape[:3]
+            radial_out = num_radial - kernel + 1
+            banded = weight.new_zeros(radial_out, out_channels, num_radial, in_channels,
+                                      *weight.shape[3:])
+            for shell in range(radial_out):
+                banded[shell, :, shell:shell + kernel] = weight.transpose(1, 2)
+            banded = banded.reshape(radial_out * out_channels, num_radial * in_channels,
+                                    *weight.shape[3:])
+            banded = banded.contiguous(memory_format=torch.channels_last)
+            weights.append(nn.Parameter(banded.to(self.dtype), requires_grad=False))
+            biases.append(nn.Parameter(bias.repeat(radial_out).to(self.dtype),
+                                       requires_grad=False))
+            num_radial = radial_out
         return nn.ParameterList(weights), nn.ParameterList(biases)
 
     def _conv(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
@@ -175,26 +202,17 @@ class FusedInferenceNet(nn.Module):
             raise ValueError(
                 f'x must have shape (B, {", ".join(map(str, self.grid))}) = (B, R, Lat, Lon), '
                 f'got {tuple(x.shape)}')
-        if self.input_transform == 'sqrt':
-            x = x.float().clamp_min(0.0).sqrt()
-        layers = list(zip(self.weights_3d, self.biases_3d))
-        if self.first_3d is not None:  # float32 first layer, then bf16 channels-last
-            x = circular_pad_longitude(x.float().unsqueeze(1), self.pad_3d, self.pad_3d)
-            x = self._conv(x, self.first_3d[0], self.first_3d[1], (0, 1, 0), (1, 1, 1), True)
-            # dtype first, then layout: half the time of one combined copy here
-            x = x.to(self.dtype).contiguous(memory_format=torch.channels_last_3d)
-            layers = layers[1:]
-        else:
-            x = x.to(self.dtype).unsqueeze(1)  # (B, 1, R, Lat, Lon)
-            x = circular_pad_longitude(x, self.pad_3d, self.pad_3d)  # Lon + 2 * layers
-            if self.channels_last:
-                x = x.contiguous(memory_format=torch.channels_last_3d)
-        for weight, bias in layers:
-            x = self._conv(x, weight, bias, (0, 1, 0), (1, 1, 1), True)  # Lon shrinks by 2
-        x = x.squeeze(2)  # (B, C, Lat, Lon)
+        x = x.float()
+        if self.input_transform == 'sqrt':  # not clamped to 0: see the module doc
+            x = x.clamp_min(_TINY).sqrt_()
+        # (B, R, Lat, Lon) is the folded 3D stage's input: channels are shells (`_radial_folded`)
+        x = circular_pad_longitude(x, self.pad_3d, self.pad_3d).to(self.dtype)  # Lon + 2 * layers
+        x = x.contiguous(memory_format=torch.channels_last)
+        for weight, bias in zip(self.weights_3d, self.biases_3d):
+            x = self._conv(x, weight, bias, (1, 0), (1, 1), True)  # Lon shrinks by 2
+        # one shell left: (B, C, Lat, Lon)
         x = circular_pad_longitude(x, *self.pad_2d)
-        if self.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
         for (dilation, pad, relu), weight, bias in zip(self.layout_2d, self.weights_2d,
                                                        self.biases_2d):
             if pad[0] != pad[1]:  # even kernel: zero latitude padding on one side more

@@ -55,6 +55,20 @@ def test_fp32_twin_equals_training_network(name):
     torch.testing.assert_close(got, expected, atol=2e-5, rtol=1e-4)
 
 
+
+def test_fp32_twin_equals_training_network_on_empty_voxels():
+    """Real grids are mostly exact zeros (empty voxels): the twin's 'sqrt' floor (module doc)
+    must not show, nor may the clamp of a negative entry differ from the training network's."""
+    net = _trained_like(NETWORKS['fast']())
+    x = _grids(net, 64)
+    x[x < 0.6] = 0.0  # about 85 % empty, as on the held-out real scans
+    x[0, 0, 0, :4] = -0.5  # out of the grid's range: both clamp it
+    fused = fuse_for_inference(net, 'fp32')
+    with torch.inference_mode():
+        expected = net(x)
+        got = fused(x)
+    torch.testing.assert_close(got, expected, atol=2e-5, rtol=1e-4)
+
 def test_twin_keeps_longitude_roll_invariance():
     torch.manual_seed(2)
     net = _trained_like(NETWORKS['fast']())
