@@ -5,6 +5,7 @@ import inspect
 import numpy as np
 import pytest
 from scipy.special import logsumexp
+import torch
 
 from vrhcf_core import filtering, matching
 from vrhcf_core.config import ConfigError, FilterConfig, MatchingConfig
@@ -329,3 +330,12 @@ def test_match_from_config_equals_the_keyword_call(rng):
         np.testing.assert_array_equal(pairs, expected_pairs)
         np.testing.assert_array_equal(scores, expected_scores)
     assert len(match_from_config(source, target, MatchingConfig())[0]) == 120
+
+
+@pytest.mark.parametrize('dtype', [torch.int8, torch.float32])
+def test_submatrix_equals_plain_indexing(dtype):
+    generator = torch.Generator().manual_seed(0)
+    matrix = (torch.rand(37, 37, generator=generator) * 100).to(dtype)
+    for idx in (torch.tensor([0, 3, 4, 20, 36]), torch.arange(37), torch.tensor([5]),
+                torch.zeros(0, dtype=torch.int64)):
+        assert torch.equal(filtering._submatrix(matrix, idx), matrix[idx][:, idx])
