@@ -24,6 +24,7 @@ DEFAULT_TEMPERATURE = 0.1
 _BLOCK_ELEMENTS = 1 << 22  # 4 M float32 entries = 16 MB per block
 # exp(-2 / T) stays above float32's smallest normal (1.2e-38) for T >= 2 / 87.
 _FIXED_SHIFT_MIN_TEMPERATURE = 2.0 / 87.0
+_ROW_CANDIDATES = 8  # per row, for the SCG top-k (`_top_entries`)
 
 
 def _normalized(desc: np.ndarray, name: str, device: torch.device) -> torch.Tensor:
@@ -81,22 +82,71 @@ def _scg(
             logits = (source[start:stop] @ target.T) * inv_t  # (B, Kt)
             lse_row[start:stop] = torch.logsumexp(logits, dim=1)
             lse_col = torch.logaddexp(lse_col, torch.logsumexp(logits, dim=0))
-    best_val = torch.empty(0, device=source.device)
-    best_flat = torch.empty(0, dtype=torch.int64, device=source.device)
-    for start, stop in _row_blocks(num_source, num_target):
-        log_p = (source[start:stop] @ target.T).mul_(2.0 * inv_t)
-        log_p -= lse_row[start:stop, None]
-        log_p -= lse_col[None, :]
-        k = min(top_k, log_p.numel())
-        val, flat = log_p.reshape(-1).topk(k)
-        best_val = torch.cat([best_val, val])
-        best_flat = torch.cat([best_flat, flat + start * num_target])
-        if best_val.numel() > top_k:
-            best_val, keep = best_val.topk(top_k)
-            best_flat = best_flat[keep]
-    order = torch.argsort(best_val, descending=True, stable=True)  # ties in a fixed order
-    best_val, best_flat = best_val[order], best_flat[order]
-    return best_flat // num_target, best_flat % num_target, best_val.exp()
+    flat, val = _top_entries(
+        lambda start, stop: _log_p(source[start:stop], target, inv_t, lse_row[start:stop],
+                                   lse_col),
+        num_source, num_target, top_k)
+    return flat // num_target, flat % num_target, val.exp()
+
+
+def _log_p(source_rows: torch.Tensor, target: torch.Tensor, inv_t: float,
+           lse_rows: torch.Tensor, lse_col: torch.Tensor) -> torch.Tensor:
+    """Rows (B, Kt) of the dual-softmax log-probability ``2 S / T - lse_row - lse_col``."""
+    log_p = (source_rows @ target.T).mul_(2.0 * inv_t)
+    log_p -= lse_rows[:, None]
+    log_p -= lse_col[None, :]
+    return log_p
+
+
+def _top_entries(rows_of, num_rows: int, num_cols: int,
+                 top_k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``top_k`` largest entries of a (num_rows, num_cols) matrix given by row blocks
+    (``rows_of(start, stop)`` -> (stop - start, num_cols), the same values for the same block):
+    flat indices and values, by value descending and, among equal values, by flat index.
+
+    One `topk` over the flattened matrix with k ~ num_rows took 30 ms at 1769 x 1546 on this
+    project's CPU. Instead each row gives its ``_ROW_CANDIDATES`` best (`topk` along rows, 3 ms
+    there); the k-th best of those, tau, is at most the k-th best overall, so every entry of
+    the answer is >= tau. A row whose last candidate is below tau holds all its entries >= tau
+    among its candidates; the few others ("full" rows) give every entry >= tau, from their
+    block (kept when there is one block, computed again otherwise). The answer is the top
+    ``top_k`` of that candidate set: exact.
+    """
+    m = min(_ROW_CANDIDATES, num_cols)
+    blocks = list(_row_blocks(num_rows, num_cols))
+    values, flats, bounds = [], [], []
+    block = None
+    for start, stop in blocks:
+        block = rows_of(start, stop)  # (B, num_cols)
+        val, col = block.topk(m, dim=1)  # (B, m), each row descending
+        rows = torch.arange(start, stop, device=block.device)
+        values.append(val)
+        flats.append(col + rows[:, None] * num_cols)
+        bounds.append(val[:, -1])
+    values, flats, bounds = torch.cat(values), torch.cat(flats), torch.cat(bounds)  # (R, m)
+    k = min(top_k, num_rows * num_cols)
+    if m < num_cols:
+        tau = (values.reshape(-1).topk(k).values[-1] if k <= values.numel()
+               else torch.tensor(-float('inf'), device=values.device))
+        full = bounds >= tau  # rows that may hold more entries >= tau than their candidates
+        keep = ~full
+        values, flats = [values[keep].reshape(-1)], [flats[keep].reshape(-1)]
+        for start, stop in blocks:
+            rows = torch.nonzero(full[start:stop])[:, 0]  # within the block
+            if rows.numel() == 0:
+                continue
+            part = (block if len(blocks) == 1 else rows_of(start, stop))[rows]
+            row, col = torch.nonzero(part >= tau, as_tuple=True)
+            values.append(part[row, col])
+            flats.append(col + (rows[row] + start) * num_cols)
+        values, flats = torch.cat(values), torch.cat(flats)
+        above = values >= tau  # the other candidates of the rows cannot be in the answer
+        values, flats = values[above], flats[above]
+    values, flats = values.reshape(-1), flats.reshape(-1)
+    order = torch.argsort(flats)  # ties by flat index: independent of blocks and candidates
+    values, flats = values[order], flats[order]
+    order = torch.argsort(values, descending=True, stable=True)[:k]
+    return flats[order], values[order]
 
 
 def match_descriptors(

@@ -75,6 +75,23 @@ def test_scg_equals_dense_dual_softmax_top_k(rng, monkeypatch, temperature):
     np.testing.assert_array_equal(pairs_one_block, pairs)
 
 
+
+@pytest.mark.parametrize('block_elements', [1 << 22, 64])  # one block; many (recomputed rows)
+@pytest.mark.parametrize('levels, top_k', [(1000, 30), (3, 30), (3, 500), (1000, 2000)])
+def test_top_entries_equals_a_full_sort(monkeypatch, block_elements, levels, top_k):
+    """The candidate top-k of SCG (`matching._top_entries`) against a full sort of the matrix:
+    value descending, ties by flat index. Few distinct levels make every row "full" (its
+    candidates tie with tau); top_k beyond the candidates or the matrix size are clipped."""
+    monkeypatch.setattr(matching, '_BLOCK_ELEMENTS', block_elements)
+    generator = torch.Generator().manual_seed(levels + top_k)
+    matrix = torch.randint(0, levels, (23, 31), generator=generator).float()
+    flats, values = matching._top_entries(lambda start, stop: matrix[start:stop].clone(),
+                                          23, 31, top_k)
+    flat = matrix.reshape(-1).numpy()
+    expected = np.lexsort((np.arange(flat.size), -flat))[:top_k]
+    np.testing.assert_array_equal(flats.numpy(), expected)
+    np.testing.assert_array_equal(values.numpy(), flat[expected])
+
 def test_scg_temperature_changes_ranking(rng):
     source = rng.normal(size=(40, 8))
     target = rng.normal(size=(40, 8))
