@@ -251,6 +251,7 @@ def refine_icp(
     point_to_plane: bool = False,
     relative_fitness: float = 1e-6,
     relative_rmse: float = 1e-6,
+    target_tree=None,
 ) -> tuple[np.ndarray, float, float]:
     """ICP refinement of ``T_init`` (4, 4) on full clouds (N, 3) and (M, 3).
 
@@ -263,6 +264,7 @@ def refine_icp(
     Returns ``(T, fitness, inlier_rmse)``: fitness = share of source points with a target point
     within ``max_correspondence_distance`` under T (higher is better), inlier_rmse in metres over
     those points (lower is better). test_pose.py checks it against Open3D on the same input.
+    ``target_tree``: a `cKDTree` of ``target_cloud`` the caller already has (built here if None).
     """
     from scipy.spatial import cKDTree
 
@@ -272,7 +274,9 @@ def refine_icp(
     if T_init.shape != (4, 4) or not np.all(np.isfinite(T_init)):
         raise ValueError(f'T_init must be a finite (4, 4) matrix, got shape {T_init.shape}')
     _check_search(max_correspondence_distance, max_iterations)
-    tree = cKDTree(target_cloud)
+    tree = cKDTree(target_cloud) if target_tree is None else target_tree
+    if tree.n != len(target_cloud):
+        raise ValueError(f'target_tree holds {tree.n} points, target_cloud {len(target_cloud)}')
     normals = (_normals(target_cloud, tree, radius_m=2.0 * max_correspondence_distance, max_nn=30)
                if point_to_plane else None)
 

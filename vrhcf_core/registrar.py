@@ -72,7 +72,6 @@ class CloudFeatures:
     sample: np.ndarray  # (S, 3) fixed subset of points that scores candidate poses
     timings: dict = field(default_factory=dict)  # seconds of preprocess .. descriptor
     _tree: Optional[cKDTree] = field(default=None, repr=False)
-    _grids: Optional[np.ndarray] = field(default=None, repr=False)  # network input, until run
 
     @property
     def tree(self) -> cKDTree:
@@ -237,11 +236,6 @@ class Registrar:
         others (a 10 Hz LiDAR against a 30 Hz camera) computes it once and passes it to
         `register_features`.
         """
-        return self._finish(self._prepare(points, side))
-
-    def _prepare(self, points: np.ndarray, side: str) -> CloudFeatures:
-        """`describe` up to the network: the features with `descriptors` None and the network
-        input kept in `_grids` (the geometric stages are numpy on one core; see `register`)."""
         if side not in SIDES:
             raise ValueError(f'side: must be one of {SIDES}, got {side!r}')
         cfg = self.config
@@ -259,43 +253,35 @@ class Registrar:
         idx = keypoints_from_config(cloud, cfg.keypoints, rng=rng)
         keypoints = cloud[idx]  # (K, 3)
         timings['keypoints'] = time.perf_counter() - start
-        descriptors, grids = self._describe(cloud, keypoints, rng, timings)  # (K, D) or None
+        descriptors = self._describe(cloud, keypoints, rng, timings)  # (K, D)
         sample = _cap(cloud, FITNESS_SAMPLE, rng)  # (<= FITNESS_SAMPLE, 3) scores every pose
-        return CloudFeatures(side, cloud, keypoints, descriptors, sample, timings, _grids=grids)
-
-    def _finish(self, features: CloudFeatures) -> CloudFeatures:
-        """Run the network on the grids `_prepare` left (nothing to do when it computed the
-        descriptors itself)."""
-        grids = features._grids
-        if grids is not None:
-            start = time.perf_counter()
-            features.descriptors = self.extractor(grids)  # (K, D)
-            features.timings['descriptor'] = (features.timings.get('descriptor', 0.0)
-                                              + time.perf_counter() - start)
-            features._grids = None
-        return features
+        # the pair half searches the target's KD-tree: built here, in the side's own thread
+        tree = cKDTree(cloud) if side == 'target' else None
+        return CloudFeatures(side, cloud, keypoints, descriptors, sample, timings, _tree=tree)
 
     def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
         """Estimate T_target_source for source (N, 3) and target (M, 3) clouds in metres.
 
-        The two clouds' geometric stages (preprocessing to spherical grids: numpy, one core)
-        run at once, the target's in a helper thread; the network then describes each side
-        with torch's threads. Each side draws from its own random stream, so the result is the
-        same as `register_features(describe(source), describe(target))`.
+        The two clouds are described at once, the target in a helper thread: each side's
+        geometric stages (numpy, one core) and then its network (torch). Whichever side is
+        through its geometry first runs its network while the other still works on its own;
+        with the sides in turn (the network after both geometries) registrations on held-out
+        real pairs took 35 ms longer at the median on this project's 2-core CPU. Each side
+        draws from its own random stream, so the result is the same as
+        `register_features(describe(source), describe(target))`.
         """
         start_total = time.perf_counter()
-        target_job = self._helper().submit(self._prepare, target, 'target')
+        target_job = self._helper().submit(self.describe, target, side='target')
         try:
-            source_features = self._prepare(source, 'source')
+            source_features = self.describe(source, side='source')
         except BaseException:
             wait([target_job])  # the source's error wins, as when the sides ran in turn
             raise
         target_features = target_job.result()  # raises the target's error, if any
-        return self.register_features(self._finish(source_features),
-                                      self._finish(target_features), start_time=start_total)
+        return self.register_features(source_features, target_features, start_time=start_total)
 
     def _helper(self) -> ThreadPoolExecutor:
-        """The thread that prepares the target side in `register`, started on first use."""
+        """The thread that describes the target side in `register`, started on first use."""
         if self._pool is None:
             with _POOL_LOCK:
                 if self._pool is None:
@@ -408,19 +394,21 @@ class Registrar:
         return int(inlier_mask(corr_source[rest], corr_target[rest], rival,
                                threshold_m=threshold).sum())
 
-    def _describe(self, points, centers, rng,
-                  timings) -> tuple[Optional[np.ndarray], Optional[np.ndarray]]:
-        """(descriptors, None), or (None, grids) where the network is still to run on them."""
+    def _describe(self, points, centers, rng, timings) -> np.ndarray:
+        """Descriptors (K, D) of `centers` in `points`; adds the stages' times to `timings`."""
         vg, pc = self.config.voxel_grid, self.config.patches
         if self.config.descriptor.kind == 'fpfh':  # the 'w/o SV' ablation: a point descriptor
             start = time.perf_counter()
             descriptors = describe_fpfh(points, centers, radius_m=pc.radius_m)
             timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
-            return descriptors, None
+            return descriptors
         spherical = grids_from_config(points, centers, pc, vg, rng=rng)
         for key, value in spherical.timings.items():
             timings[key] = timings.get(key, 0.0) + value
-        return None, spherical.grids
+        start = time.perf_counter()
+        descriptors = self.extractor(spherical.grids)  # (K, D)
+        timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
+        return descriptors
 
     def _estimate_pose(self, source: np.ndarray, target: np.ndarray,
                        weights: np.ndarray) -> tuple[np.ndarray, str]:
@@ -438,10 +426,12 @@ class Registrar:
     def _refine(self, source_pts, target_pts, T, target_tree, source_sample, rng) -> np.ndarray:
         """ICP-polished T, or T itself when ICP loses overlap (it can slide along planes)."""
         pose, acc = self.config.pose, self.config.acceptance
-        refined, _, _ = refine_icp(_cap(source_pts, ICP_MAX_POINTS, rng),
-                                   _cap(target_pts, ICP_MAX_POINTS, rng), T,
+        source_icp = _cap(source_pts, ICP_MAX_POINTS, rng)
+        target_icp = _cap(target_pts, ICP_MAX_POINTS, rng)
+        refined, _, _ = refine_icp(source_icp, target_icp, T,
                                    max_correspondence_distance=pose.icp_max_correspondence_distance_m,
-                                   max_iterations=pose.icp_max_iterations)
+                                   max_iterations=pose.icp_max_iterations,
+                                   target_tree=target_tree if target_icp is target_pts else None)
         before = fitness(source_sample, target_tree, T, acc.overlap_threshold_m)
         after = fitness(source_sample, target_tree, refined, acc.overlap_threshold_m)
         return refined if after >= before else T

@@ -179,6 +179,22 @@ def test_icp_rejects_bad_input(rng):
         refine_icp(cloud, cloud, np.eye(4), max_correspondence_distance=0.0)
 
 
+
+def test_icp_uses_the_callers_tree_of_the_target(rng):
+    from scipy.spatial import cKDTree
+
+    target = _three_planes(rng).astype(np.float32)
+    T_gt = random_transform(rng, max_angle_deg=10.0, max_translation_m=0.1)
+    source = apply_transform(_three_planes(rng), np.linalg.inv(T_gt))
+    own = refine_icp(source, target, np.eye(4), max_correspondence_distance=0.2)
+    given = refine_icp(source, target, np.eye(4), max_correspondence_distance=0.2,
+                       target_tree=cKDTree(target))
+    np.testing.assert_array_equal(given[0], own[0])
+    assert given[1:] == own[1:]
+    with pytest.raises(ValueError, match='target_tree holds'):
+        refine_icp(source, target, np.eye(4), max_correspondence_distance=0.2,
+                   target_tree=cKDTree(target[:-1]))
+
 @pytest.mark.parametrize('point_to_plane', [False, True])
 def test_icp_agrees_with_open3d(rng, point_to_plane):
     """refine_icp (scipy) follows Open3D's registration_icp loop: same pose, fitness and RMSE."""
