@@ -341,12 +341,19 @@ class Registrar:
             timings['refine'] = time.perf_counter() - start
 
         start = time.perf_counter()
-        evidence = compute_evidence(
-            T, corr_source, corr_target, source_keypoints=source_kp, target_keypoints=target_kp,
-            source_sample=source_sample, target_sample=target_sample, target_tree=target_tree,
-            inlier_threshold_m=cfg.pose.inlier_threshold_m,
-            overlap_threshold_m=cfg.acceptance.overlap_threshold_m,
-            second_inliers=self._second_hypothesis_inliers(T, corr_source, corr_target), rng=rng)
+        # the rival (a filter run: torch) in the helper thread, the rest (KD-tree searches) here
+        rival = self._helper().submit(self._second_hypothesis_inliers, T, corr_source,
+                                      corr_target)
+        try:
+            evidence = compute_evidence(
+                T, corr_source, corr_target, source_keypoints=source_kp,
+                target_keypoints=target_kp, source_sample=source_sample,
+                target_sample=target_sample, target_tree=target_tree,
+                inlier_threshold_m=cfg.pose.inlier_threshold_m,
+                overlap_threshold_m=cfg.acceptance.overlap_threshold_m, second_inliers=0, rng=rng)
+        finally:
+            wait([rival])  # an error here wins; the rival never runs on behind the caller
+        evidence = replace(evidence, second_inliers=rival.result())  # or raises its error
         confidence = (self.confidence_model.predict(evidence.features())
                       if self.confidence_model is not None else 0.0)
         timings['scoring'] = time.perf_counter() - start
