@@ -32,7 +32,7 @@ def main() -> int:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--preset', default='fast')
     parser.add_argument('--threads', type=int, default=0,
-                        help='torch threads (0 = half the cores, as `vrhcf register`)')
+                        help="torch threads (0 = torch's default, as `vrhcf register`)")
     parser.add_argument('--json', default=None, help='write the results here')
     args = parser.parse_args()
 
@@ -42,9 +42,9 @@ def main() -> int:
     from vrhcf_core.eval.baselines import FpfhRansac
     from vrhcf_core.eval.metrics import rotation_error_deg, translation_error_m
     from vrhcf_core.eval.scans import ScanDataset
-    from vrhcf_core.registrar import side_threads
 
-    torch.set_num_threads(args.threads if args.threads > 0 else side_threads())
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     dataset = ScanDataset(args.root, split=args.split, pairs_per_scan=args.pairs_per_scan,
                           seed=args.seed)
     methods = {'vrhcf': Registrar(RegistrationConfig.preset(args.preset)),

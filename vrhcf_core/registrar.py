@@ -16,7 +16,6 @@ from concurrent.futures import ThreadPoolExecutor, wait
 import copy
 from dataclasses import dataclass, field, replace
 import logging
-import os
 from pathlib import Path
 import threading
 import time
@@ -50,8 +49,7 @@ from vrhcf_core.scoring import (
 )
 from vrhcf_core.transforms import apply_transform, make_transform
 
-__all__ = ['CloudFeatures', 'InputError', 'Registrar', 'RegistrationResult', 'default_preset',
-           'side_threads']
+__all__ = ['CloudFeatures', 'InputError', 'Registrar', 'RegistrationResult', 'default_preset']
 
 LOGGER = logging.getLogger(__name__)
 MIN_POINTS = 16  # below this after preprocessing no patch statistics make sense
@@ -134,23 +132,6 @@ def default_preset() -> str:
     from vrhcf_core.weights import has_shipped_weights
 
     return 'fast' if has_shipped_weights('fast') else 'handcrafted'
-
-
-def side_threads() -> int:
-    """torch threads that suit `Registrar.register` in a process of its own: half the cores
-    this process may run on, at least 1.
-
-    `register` describes the two clouds at once, each in its own thread, and each thread's
-    torch operations use torch's intra-op threads: with torch's default (one per core) both
-    sides together ask for twice the cores there are. On this project's 2-core CPU one thread
-    each registered held-out real pairs faster (median 0.175 s against 0.18-0.20 s).
-    The library never changes torch's threads itself; the CLI applies this by default.
-    """
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):  # not on Linux
-        cores = os.cpu_count() or 1
-    return max(1, cores // 2)
 
 
 def _load_model(config: RegistrationConfig, weights: Optional[Union[str, Path]], device: str):

@@ -25,8 +25,8 @@ def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--weights', default=None, help='3DCCN weights (.safetensors)')
     parser.add_argument('--seed', type=int, default=None, help='random seed (determinism)')
     parser.add_argument('--threads', type=int, default=0,
-                        help='torch CPU threads (0 = half the cores: the two clouds are '
-                             'described at once, each with its own torch threads)')
+                        help="torch CPU threads (0 = torch's default; 1 is often faster on a "
+                             'small shared CPU)')
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -73,12 +73,13 @@ def _fail(message: str) -> int:
 
 
 def _make_registrar(args):
-    import torch
-
     from vrhcf_core.config import RegistrationConfig
-    from vrhcf_core.registrar import Registrar, default_preset, side_threads
+    from vrhcf_core.registrar import Registrar, default_preset
 
-    torch.set_num_threads(args.threads if args.threads > 0 else side_threads())
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
     preset = args.preset or default_preset()
     overrides = {} if args.seed is None else {'seed': args.seed}
     config = RegistrationConfig.preset(preset, **overrides)
