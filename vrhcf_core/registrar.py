@@ -23,6 +23,7 @@ from typing import Optional, Union
 
 import numpy as np
 from scipy.spatial import cKDTree
+import torch
 
 from vrhcf_core.config import AcceptanceConfig, RegistrationConfig
 from vrhcf_core.descriptors import (
@@ -267,13 +268,17 @@ class Registrar:
         through its geometry first runs its network while the other still works on its own;
         with the sides in turn (the network after both geometries) registrations on held-out
         real pairs took 35 ms longer at the median on this project's 2-core CPU. Each side
+        runs torch on half the caller's torch threads (at least 1; `_with_threads`), so the
+        two together use what the caller allows; the pair half runs on all of them. Each side
         draws from its own random stream, so the result is the same as
         `register_features(describe(source), describe(target))`.
         """
         start_total = time.perf_counter()
-        target_job = self._helper().submit(self.describe, target, side='target')
+        threads = max(1, torch.get_num_threads() // 2)
+        target_job = self._helper().submit(_with_threads, threads, self.describe, target,
+                                           side='target')
         try:
-            source_features = self.describe(source, side='source')
+            source_features = _with_threads(threads, self.describe, source, side='source')
         except BaseException:
             wait([target_job])  # the source's error wins, as when the sides ran in turn
             raise
@@ -341,8 +346,11 @@ class Registrar:
             timings['refine'] = time.perf_counter() - start
 
         start = time.perf_counter()
-        # the rival (a filter run: torch) in the helper thread, the rest (KD-tree searches) here
-        rival = self._helper().submit(self._second_hypothesis_inliers, T, corr_source,
+        # the rival (a filter run: torch) in the helper thread, the rest (KD-tree searches) here.
+        # On half the threads, as the sides: a second OpenMP team of the caller's size spins on
+        # its cores after each operation and slowed this thread's own filtering by half.
+        rival = self._helper().submit(_with_threads, max(1, torch.get_num_threads() // 2),
+                                      self._second_hypothesis_inliers, T, corr_source,
                                       corr_target)
         try:
             evidence = compute_evidence(
@@ -454,6 +462,23 @@ class Registrar:
             scores=np.zeros(0, np.float32), kept_mask=np.zeros(0, bool), timings=timings,
             message=message, preset=self.config.name, confidence=0.0, reason=reason,
             transformation_before_refine=np.eye(4))
+
+
+def _with_threads(threads: int, function, *args, **kwargs):
+    """``function(*args, **kwargs)`` with torch on ``threads`` intra-op threads in this thread.
+
+    torch's CPU threads are OpenMP's, whose thread count belongs to each calling thread: set
+    here, it holds for this thread's operations only (a helper thread's setting leaves the
+    caller's alone; `test_registrar.py` checks it), and it is restored afterwards.
+    """
+    previous = torch.get_num_threads()
+    if previous == threads:
+        return function(*args, **kwargs)
+    torch.set_num_threads(threads)
+    try:
+        return function(*args, **kwargs)
+    finally:
+        torch.set_num_threads(previous)
 
 
 def _preprocess(points: np.ndarray, cfg, rng, name: str) -> np.ndarray:

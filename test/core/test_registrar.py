@@ -236,3 +236,36 @@ def test_method_names_are_defined_once_in_config_without_torch():
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          check=True).stdout
     assert out.strip() == 'False'
+
+
+def test_with_threads_sets_torch_threads_for_the_calling_thread_only():
+    """`register` runs each side on half the caller's torch threads, the target's in a helper
+    thread: the setting holds inside the call, in that thread only, and is restored."""
+    import threading
+
+    import torch
+
+    from vrhcf_core.registrar import _with_threads
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        seen = {}
+
+        def probe(name):
+            seen[name] = torch.get_num_threads()
+            return name
+
+        helper = threading.Thread(target=lambda: seen.setdefault(
+            'helper_after', (_with_threads(1, probe, 'helper'), torch.get_num_threads())[1]))
+        helper.start()
+        helper.join()
+        assert seen['helper'] == 1 and seen['helper_after'] == 2
+        assert torch.get_num_threads() == 2  # the helper's setting left this thread alone
+        assert _with_threads(1, probe, 'caller') == 'caller'
+        assert seen['caller'] == 1 and torch.get_num_threads() == 2
+        with pytest.raises(ZeroDivisionError):
+            _with_threads(1, lambda: 1 / 0)
+        assert torch.get_num_threads() == 2  # restored after an error too
+    finally:
+        torch.set_num_threads(before)
