@@ -164,15 +164,23 @@ class DescriptorExtractor:
     def __call__(self, grids: np.ndarray) -> np.ndarray:
         if self.model is None:
             return _handcrafted(grids)
+        return self.join([self.describe_batch(grids, rows) for rows in self.batches(len(grids))])
+
+    def batches(self, count: int) -> list[slice]:
+        """The row slices of ``count`` grids that `__call__` runs through the network."""
+        return [slice(start, min(count, start + self.batch_size))
+                for start in range(0, count, self.batch_size)]
+
+    def describe_batch(self, grids: np.ndarray, rows: slice) -> np.ndarray:
+        """Descriptors (B, D) of ``grids[rows]``, one of `batches` (network extractors only)."""
         import torch
 
-        runner = self.runner
-        outputs = []
         with torch.inference_mode():
-            for start in range(0, grids.shape[0], self.batch_size):
-                batch = torch.from_numpy(
-                    np.ascontiguousarray(grids[start:start + self.batch_size])).to(self.device)
-                outputs.append(runner(batch).float().cpu().numpy())
+            batch = torch.from_numpy(np.ascontiguousarray(grids[rows])).to(self.device)
+            return self.runner(batch).float().cpu().numpy()
+
+    def join(self, outputs: list[np.ndarray]) -> np.ndarray:
+        """`describe_batch` results in batch order as one (K, D) array."""
         if not outputs:
             dim = int(getattr(self.model, 'descriptor_dim', 32))
             return np.zeros((0, dim), dtype=np.float32)

@@ -237,6 +237,10 @@ class Registrar:
         others (a 10 Hz LiDAR against a 30 Hz camera) computes it once and passes it to
         `register_features`.
         """
+        return self._describe_side(points, side, self.extractor)
+
+    def _describe_side(self, points: np.ndarray, side: str, network) -> CloudFeatures:
+        """`describe`, the grids' descriptors from ``network(grids)``."""
         if side not in SIDES:
             raise ValueError(f'side: must be one of {SIDES}, got {side!r}')
         cfg = self.config
@@ -254,7 +258,7 @@ class Registrar:
         idx = keypoints_from_config(cloud, cfg.keypoints, rng=rng)
         keypoints = cloud[idx]  # (K, 3)
         timings['keypoints'] = time.perf_counter() - start
-        descriptors = self._describe(cloud, keypoints, rng, timings)  # (K, D)
+        descriptors = self._describe(cloud, keypoints, rng, timings, network)  # (K, D)
         sample = _cap(cloud, FITNESS_SAMPLE, rng)  # (<= FITNESS_SAMPLE, 3) scores every pose
         # the pair half searches the target's KD-tree: built here, in the side's own thread
         tree = cKDTree(cloud) if side == 'target' else None
@@ -269,16 +273,20 @@ class Registrar:
         with the sides in turn (the network after both geometries) registrations on held-out
         real pairs took 35 ms longer at the median on this project's 2-core CPU. Each side
         runs torch on half the caller's torch threads (at least 1; `_with_threads`), so the
-        two together use what the caller allows; the pair half runs on all of them. Each side
+        two together use what the caller allows; the pair half runs on all of them. The
+        network's batches of both sides go to whichever of the two threads is free
+        (`_SharedBatches`): a camera view often has twice the keypoints of its LiDAR partner,
+        and the thread done first would otherwise wait. Each side
         draws from its own random stream, so the result is the same as
         `register_features(describe(source), describe(target))`.
         """
         start_total = time.perf_counter()
         threads = max(1, torch.get_num_threads() // 2)
-        target_job = self._helper().submit(_with_threads, threads, self.describe, target,
-                                           side='target')
+        network = _SharedBatches(self.extractor, sides=len(SIDES))
+        target_job = self._helper().submit(_with_threads, threads, network.side, self, target,
+                                           'target')
         try:
-            source_features = _with_threads(threads, self.describe, source, side='source')
+            source_features = _with_threads(threads, network.side, self, source, 'source')
         except BaseException:
             wait([target_job])  # the source's error wins, as when the sides ran in turn
             raise
@@ -409,7 +417,7 @@ class Registrar:
         return int(inlier_mask(corr_source[rest], corr_target[rest], rival,
                                threshold_m=threshold).sum())
 
-    def _describe(self, points, centers, rng, timings) -> np.ndarray:
+    def _describe(self, points, centers, rng, timings, network) -> np.ndarray:
         """Descriptors (K, D) of `centers` in `points`; adds the stages' times to `timings`."""
         vg, pc = self.config.voxel_grid, self.config.patches
         if self.config.descriptor.kind == 'fpfh':  # the 'w/o SV' ablation: a point descriptor
@@ -421,7 +429,7 @@ class Registrar:
         for key, value in spherical.timings.items():
             timings[key] = timings.get(key, 0.0) + value
         start = time.perf_counter()
-        descriptors = self.extractor(spherical.grids)  # (K, D)
+        descriptors = network(spherical.grids)  # (K, D)
         timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
         return descriptors
 
@@ -462,6 +470,74 @@ class Registrar:
             scores=np.zeros(0, np.float32), kept_mask=np.zeros(0, bool), timings=timings,
             message=message, preset=self.config.name, confidence=0.0, reason=reason,
             transformation_before_refine=np.eye(4))
+
+
+class _SharedBatches:
+    """The network batches of `register`'s two sides, run by whichever of its threads is free.
+
+    Each side calls `side`: its geometry, then `compute` on its grids, which queues the grids'
+    batches (`DescriptorExtractor.batches`) and runs queued batches, of either side, until its
+    own are done; then the side helps with the other side's batches until no side can add more
+    (each side adds its grids once, or none if it fails or has no network to run). A batch is
+    the same computation whichever thread runs it, so the descriptors equal `describe`'s.
+    """
+
+    def __init__(self, extractor: DescriptorExtractor, *, sides: int) -> None:
+        self._extractor = extractor
+        self._cond = threading.Condition()
+        self._tasks: list = []  # (job, batch index), first in first out
+        self._open = sides  # sides that may still queue batches
+
+    def side(self, registrar: 'Registrar', points: np.ndarray, side: str) -> CloudFeatures:
+        state = {'queued': False}
+        try:
+            if self._extractor.model is None:  # handcrafted: no network batches to share
+                return registrar._describe_side(points, side, self._extractor)
+            return registrar._describe_side(points, side, lambda grids: self._compute(grids,
+                                                                                      state))
+        finally:
+            if not state['queued']:
+                with self._cond:
+                    self._open -= 1
+                    self._cond.notify_all()
+            self._work(None)  # the other side's batches, until nothing more can come
+
+    def _compute(self, grids: np.ndarray, state: dict) -> np.ndarray:
+        job = {'grids': grids, 'batches': self._extractor.batches(len(grids)), 'done': 0,
+               'error': None}
+        job['outputs'] = [None] * len(job['batches'])
+        with self._cond:
+            self._tasks.extend((job, index) for index in range(len(job['batches'])))
+            state['queued'] = True
+            self._open -= 1
+            self._cond.notify_all()
+        self._work(job)
+        if job['error'] is not None:
+            raise job['error']
+        return self._extractor.join(job['outputs'])
+
+    def _work(self, until: Optional[dict]) -> None:
+        """Run queued batches until ``until``'s are all done (None: until none can come)."""
+        while True:
+            with self._cond:
+                while True:
+                    if until is not None and until['done'] == len(until['batches']):
+                        return
+                    if self._tasks:
+                        job, index = self._tasks.pop(0)
+                        break
+                    if until is None and self._open == 0:
+                        return
+                    self._cond.wait()
+            try:
+                output = self._extractor.describe_batch(job['grids'], job['batches'][index])
+            except BaseException as exc:  # the side that owns the batch raises it
+                output = None
+                job['error'] = job['error'] or exc
+            with self._cond:
+                job['outputs'][index] = output
+                job['done'] += 1
+                self._cond.notify_all()
 
 
 def _with_threads(threads: int, function, *args, **kwargs):

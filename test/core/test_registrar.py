@@ -269,3 +269,109 @@ def test_with_threads_sets_torch_threads_for_the_calling_thread_only():
         assert torch.get_num_threads() == 2  # restored after an error too
     finally:
         torch.set_num_threads(before)
+
+
+class _SlowExtractor:
+    """`DescriptorExtractor`'s batch interface over a toy network (row sums), slow enough
+    per batch that the two sides' threads overlap."""
+
+    model = object()  # a network extractor
+
+    def __init__(self, fail_on=None):
+        import threading
+
+        self.fail_on = fail_on
+        self.threads = set()
+        self._lock = threading.Lock()
+
+    def batches(self, count):
+        return [slice(start, min(count, start + 4)) for start in range(0, count, 4)]
+
+    def describe_batch(self, grids, rows):
+        import threading
+        import time
+
+        with self._lock:
+            self.threads.add(threading.current_thread().name)
+        time.sleep(0.01)
+        if self.fail_on is not None and grids[rows.start, 0] == self.fail_on:
+            raise RuntimeError('batch failed')
+        return grids[rows].sum(axis=1, keepdims=True)
+
+    def join(self, outputs):
+        return np.concatenate(outputs)
+
+
+class _GridsRegistrar:
+    """Stands in for `Registrar._describe_side`: the points are the grids."""
+
+    def __init__(self, geometry_s):
+        self.geometry_s = geometry_s
+
+    def _describe_side(self, points, side, network):
+        import time
+
+        time.sleep(self.geometry_s[side])
+        if isinstance(points, Exception):
+            raise points
+        return network(points)
+
+
+def _run_sides(shared, registrar, source, target):
+    """Both sides at once as `register` runs them: (source result, target result), each the
+    side's return value or its exception; daemon threads, so a hang fails instead of blocking."""
+    import threading
+
+    results = {}
+
+    def run(side, points):
+        try:
+            results[side] = shared.side(registrar, points, side)
+        except Exception as exc:  # noqa: BLE001 - the test inspects it
+            results[side] = exc
+
+    threads = [threading.Thread(target=run, args=(side, points), name=side, daemon=True)
+               for side, points in (('target', target), ('source', source))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=10)
+        assert not thread.is_alive(), f'the {thread.name} side hangs'
+    return results['source'], results['target']
+
+
+def test_shared_batches_run_both_sides_batches_on_both_threads():
+    from vrhcf_core.registrar import _SharedBatches
+
+    extractor = _SlowExtractor()
+    source = np.arange(40 * 3, dtype=np.float32).reshape(40, 3)
+    target = -np.arange(8 * 3, dtype=np.float32).reshape(8, 3)
+    # the target's geometry is quick, its thread then runs most of the source's 10 batches
+    registrar = _GridsRegistrar({'source': 0.05, 'target': 0.0})
+    got_source, got_target = _run_sides(_SharedBatches(extractor, sides=2), registrar, source,
+                                        target)
+    np.testing.assert_array_equal(got_source, source.sum(axis=1, keepdims=True))
+    np.testing.assert_array_equal(got_target, target.sum(axis=1, keepdims=True))
+    assert len(extractor.threads) == 2
+
+
+def test_shared_batches_raise_in_the_owning_side_and_never_hang():
+    from vrhcf_core.registrar import _SharedBatches
+
+    source = np.arange(40 * 3, dtype=np.float32).reshape(40, 3)
+    target = -np.arange(8 * 3, dtype=np.float32).reshape(8, 3)
+    registrar = _GridsRegistrar({'source': 0.02, 'target': 0.0})
+    # a failing batch of the source, wherever it runs, is the source's error
+    got_source, got_target = _run_sides(_SharedBatches(_SlowExtractor(fail_on=source[8, 0]),
+                                                       sides=2), registrar, source, target)
+    assert isinstance(got_source, RuntimeError)
+    np.testing.assert_array_equal(got_target, target.sum(axis=1, keepdims=True))
+    # a side that fails before it queues anything lets the other finish alone
+    got_source, got_target = _run_sides(_SharedBatches(_SlowExtractor(), sides=2), registrar,
+                                        ValueError('no points'), target)
+    assert isinstance(got_source, ValueError)
+    np.testing.assert_array_equal(got_target, target.sum(axis=1, keepdims=True))
+    got_source, got_target = _run_sides(_SharedBatches(_SlowExtractor(), sides=2), registrar,
+                                        source, ValueError('no points'))
+    np.testing.assert_array_equal(got_source, source.sum(axis=1, keepdims=True))
+    assert isinstance(got_target, ValueError)
