@@ -276,8 +276,8 @@ class Registrar:
         two together use what the caller allows; the pair half runs on all of them. The
         network's batches of both sides go to whichever of the two threads is free
         (`_SharedBatches`): a camera view often has twice the keypoints of its LiDAR partner,
-        and the thread done first would otherwise wait. Each side
-        draws from its own random stream, so the result is the same as
+        and the thread done first would otherwise wait. Each side draws from its own random
+        stream, so the result is the same as
         `register_features(describe(source), describe(target))`.
         """
         start_total = time.perf_counter()
@@ -475,7 +475,7 @@ class Registrar:
 class _SharedBatches:
     """The network batches of `register`'s two sides, run by whichever of its threads is free.
 
-    Each side calls `side`: its geometry, then `compute` on its grids, which queues the grids'
+    Each side calls `side`: its geometry, then `_compute` on its grids, which queues the grids'
     batches (`DescriptorExtractor.batches`) and runs queued batches, of either side, until its
     own are done; then the side helps with the other side's batches until no side can add more
     (each side adds its grids once, or none if it fails or has no network to run). A batch is
