@@ -171,8 +171,7 @@ class FusedInferenceNet(nn.Module):
         if self.fused_relu and x.device.type == 'cpu':
             return self._pointwise(x, weight, bias, list(padding), [1] * len(padding),
                                    list(dilation), 1, 'relu' if relu else 'none', [None], '')
-        conv = F.conv3d if x.dim() == 5 else F.conv2d
-        x = conv(x, weight, bias, padding=padding, dilation=dilation)
+        x = F.conv2d(x, weight, bias, padding=padding, dilation=dilation)  # every layer is 2D
         return F.relu_(x) if relu else x
 
     def fuse_relu(self, *, probe_batch: int = 8, min_cosine: float = 0.99999) -> bool:

@@ -12,6 +12,7 @@ an exception; only unusable input (wrong shape, nothing finite) raises `InputErr
 """
 from __future__ import annotations
 
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor, wait
 import copy
 from dataclasses import dataclass, field, replace
@@ -281,7 +282,7 @@ class Registrar:
         `register_features(describe(source), describe(target))`.
         """
         start_total = time.perf_counter()
-        threads = max(1, torch.get_num_threads() // 2)
+        threads = _side_threads()
         network = _SharedBatches(self.extractor, sides=len(SIDES))
         target_job = self._helper().submit(_with_threads, threads, network.side, self, target,
                                            'target')
@@ -357,7 +358,7 @@ class Registrar:
         # the rival (a filter run: torch) in the helper thread, the rest (KD-tree searches) here.
         # On half the threads, as the sides: a second OpenMP team of the caller's size spins on
         # its cores after each operation and slowed this thread's own filtering by half.
-        rival = self._helper().submit(_with_threads, max(1, torch.get_num_threads() // 2),
+        rival = self._helper().submit(_with_threads, _side_threads(),
                                       self._second_hypothesis_inliers, T, corr_source,
                                       corr_target)
         try:
@@ -472,6 +473,17 @@ class Registrar:
             transformation_before_refine=np.eye(4))
 
 
+@dataclass
+class _Job:
+    """One side's grids in `_SharedBatches`: its batches and their outputs as they finish."""
+
+    grids: np.ndarray
+    batches: list
+    outputs: list
+    done: int = 0
+    error: Optional[BaseException] = None
+
+
 class _SharedBatches:
     """The network batches of `register`'s two sides, run by whichever of its threads is free.
 
@@ -485,59 +497,63 @@ class _SharedBatches:
     def __init__(self, extractor: DescriptorExtractor, *, sides: int) -> None:
         self._extractor = extractor
         self._cond = threading.Condition()
-        self._tasks: list = []  # (job, batch index), first in first out
+        self._tasks: deque = deque()  # (job, batch index), first in first out
         self._open = sides  # sides that may still queue batches
 
     def side(self, registrar: 'Registrar', points: np.ndarray, side: str) -> CloudFeatures:
-        state = {'queued': False}
+        queued = []  # the side's job, once `_compute` queued it
         try:
             if self._extractor.model is None:  # handcrafted: no network batches to share
                 return registrar._describe_side(points, side, self._extractor)
-            return registrar._describe_side(points, side, lambda grids: self._compute(grids,
-                                                                                      state))
+            return registrar._describe_side(points, side,
+                                            lambda grids: self._compute(grids, queued))
         finally:
-            if not state['queued']:
+            if not queued:
                 with self._cond:
                     self._open -= 1
                     self._cond.notify_all()
             self._work(None)  # the other side's batches, until nothing more can come
 
-    def _compute(self, grids: np.ndarray, state: dict) -> np.ndarray:
-        job = {'grids': grids, 'batches': self._extractor.batches(len(grids)), 'done': 0,
-               'error': None}
-        job['outputs'] = [None] * len(job['batches'])
+    def _compute(self, grids: np.ndarray, queued: list) -> np.ndarray:
+        batches = self._extractor.batches(len(grids))
+        job = _Job(grids, batches, [None] * len(batches))
         with self._cond:
-            self._tasks.extend((job, index) for index in range(len(job['batches'])))
-            state['queued'] = True
+            self._tasks.extend((job, index) for index in range(len(batches)))
+            queued.append(job)
             self._open -= 1
             self._cond.notify_all()
         self._work(job)
-        if job['error'] is not None:
-            raise job['error']
-        return self._extractor.join(job['outputs'])
+        if job.error is not None:
+            raise job.error
+        return self._extractor.join(job.outputs)
 
-    def _work(self, until: Optional[dict]) -> None:
+    def _work(self, until: Optional[_Job]) -> None:
         """Run queued batches until ``until``'s are all done (None: until none can come)."""
         while True:
             with self._cond:
                 while True:
-                    if until is not None and until['done'] == len(until['batches']):
+                    if until is not None and until.done == len(until.batches):
                         return
                     if self._tasks:
-                        job, index = self._tasks.pop(0)
+                        job, index = self._tasks.popleft()
                         break
                     if until is None and self._open == 0:
                         return
                     self._cond.wait()
             try:
-                output = self._extractor.describe_batch(job['grids'], job['batches'][index])
+                output = self._extractor.describe_batch(job.grids, job.batches[index])
             except BaseException as exc:  # the side that owns the batch raises it
                 output = None
-                job['error'] = job['error'] or exc
+                job.error = job.error or exc
             with self._cond:
-                job['outputs'][index] = output
-                job['done'] += 1
+                job.outputs[index] = output
+                job.done += 1
                 self._cond.notify_all()
+
+
+def _side_threads() -> int:
+    """torch threads for each of `register`'s two concurrent sides: half the caller's."""
+    return max(1, torch.get_num_threads() // 2)
 
 
 def _with_threads(threads: int, function, *args, **kwargs):
