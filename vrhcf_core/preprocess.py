@@ -121,10 +121,11 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     return centroids.astype(np.float32)
 
 
-def _voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
-    """Voxel key of each point: (N,) int64 in the voxels' lexicographic order, or (N, 3) int64
-    rows for a huge extent (astronomic coordinates, tiny voxels) whose flat keys would
-    overflow. A 1-D unique is 5x faster than a row-wise one."""
+def _voxel_keys(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray, int]:
+    """Voxel key of each point and the keys' bound: (N,) int64 in the voxels' lexicographic
+    order, all below the bound (the box's cell count), or (N, 3) int64 rows and bound 0 for a
+    huge extent (astronomic coordinates, tiny voxels) whose flat keys would overflow. A 1-D
+    unique is 5x faster than a row-wise one."""
     # Column by column: numpy's axis-0 reductions over an (N, 3) array took 5x longer.
     columns = []
     for axis in range(3):
@@ -137,25 +138,25 @@ def _voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
         flat += columns[1]
         flat *= dims[2]
         flat += columns[2]
-        return flat  # (N,)
-    return np.stack(columns, axis=1)
+        return flat, dims[0] * dims[1] * dims[2]  # (N,)
+    return np.stack(columns, axis=1), 0
 
 
 def occupied_voxels(points: np.ndarray, voxel_size_m: float) -> int:
     """Number of occupied voxels of edge `voxel_size_m` among `points` (N, 3)."""
     if len(points) == 0:
         return 0
-    keys = _voxel_keys(points, voxel_size_m)
+    keys, _ = _voxel_keys(points, voxel_size_m)
     return int(len(np.unique(keys, axis=0 if keys.ndim == 2 else None)))
 
 
 def _voxel_inverse(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray, int]:
     """(N,) voxel index of each point, voxels numbered in ascending key order, and M."""
-    keys = _voxel_keys(points, voxel_size_m)
-    if keys.ndim == 1 and int(keys.max()) < 4 * len(keys):
+    keys, bound = _voxel_keys(points, voxel_size_m)
+    if 0 < bound <= 4 * len(keys):
         # A compact grid (a room, a camera view): rank the occupied cells by a count over the
         # grid instead of a sort, 4x faster; the same numbering.
-        occupied = np.zeros(int(keys.max()) + 1, dtype=bool)
+        occupied = np.zeros(bound, dtype=bool)
         occupied[keys] = True
         rank = np.cumsum(occupied, dtype=np.int64 if len(keys) >= 2**31 else np.int32)
         rank -= 1
