@@ -4,12 +4,19 @@
     .venv/bin/python benchmarks/bench_network.py --only config-fast fast-p --paper-patches 0
     .venv/bin/python benchmarks/bench_network.py --threads 1     # robust on a busy machine
     .venv/bin/python benchmarks/bench_network.py --threads 1 --inference  # shipped net vs twins
+    .venv/bin/python benchmarks/bench_network.py --threads 1 --int8 --root SCANS  # int8 copy
 
 Prints one row per configuration: grid (R, Lat, Lon), channels, parameters, multiply-adds per
 patch and milliseconds per patch of an eager forward pass in eval mode under
 `torch.inference_mode()`, batched like the pipeline does (wall-clock minimum and median, and
 process CPU time). The paper net is timed on a few small batches only (~30-50 ms per patch on a
 2-core CPU).
+
+`--int8` measures an int8 copy of the fast preset's shipped network (post-training static
+quantization with torch.ao FX, calibrated on the grids of training-split scans under `--root`)
+against the shipped inference twins (bf16 and fp32), on the grids of held-out scans: ms per
+patch, cosine to the fp32 twin's descriptors and the share of grids whose nearest fp32
+descriptor is their own. A measurement only: the product never runs the int8 copy.
 
 On a machine busy with other processes two OpenMP threads can be several times slower than one
 (a descheduled thread stalls every barrier); one thread's CPU time is then the stable number.
@@ -20,11 +27,14 @@ import argparse
 import statistics
 import sys
 import time
+import warnings
 
+import numpy as np
 import torch
 from torch import nn
+import torch.nn.functional as F
 
-from vrhcf_core.network import CylindricalConvNet
+from vrhcf_core.network import CylindricalConvNet, circular_pad_longitude
 
 # name -> (grid (R, Lat, Lon), channels_3d, channels_2d, descriptor_dim)
 CANDIDATES: dict[str, tuple[tuple[int, int, int], tuple[int, ...], tuple[int, ...], int]] = {
@@ -70,15 +80,21 @@ def multiply_adds_per_patch(model: CylindricalConvNet) -> int:
     return total
 
 
-def time_models(models: list[CylindricalConvNet], *, num_patches: int, batch_size: int,
-                repeats: int) -> list[dict[str, float]]:
+def time_models(models: list[nn.Module], *, num_patches: int, batch_size: int,
+                repeats: int, grids: torch.Tensor | None = None) -> list[dict[str, float]]:
     """Milliseconds per patch of each model: wall min / median and process CPU time min.
 
     Models take turns within every repeat, so a burst of load from other processes on a shared
     machine hits all of them alike; the minimum is the best estimate of the unloaded time. CPU
-    time counts all threads (about `threads` x wall when the machine is otherwise idle).
+    time counts all threads (about `threads` x wall when the machine is otherwise idle). Each
+    model runs on random grids of its own `grid` shape, or on the first `num_patches` of
+    `grids` (N, R, Lat, Lon) when given (all models alike).
     """
-    inputs = [torch.rand(num_patches, *model.grid) for model in models]  # (N, R, Lat, Lon)
+    if grids is None:
+        inputs = [torch.rand(num_patches, *model.grid) for model in models]  # (N, R, Lat, Lon)
+    else:
+        num_patches = min(num_patches, len(grids))
+        inputs = [grids[:num_patches]] * len(models)
     wall: list[list[float]] = [[] for _ in models]
     cpu: list[list[float]] = [[] for _ in models]
     with torch.inference_mode():
@@ -107,8 +123,6 @@ def describe(name: str, model: CylindricalConvNet, timing: dict[str, float]) -> 
 def time_inference(args) -> int:
     """ms per patch of the shipped fast network and its inference twins, and how far the twins'
     descriptors are from the training network's (minimum cosine) on random sparse grids."""
-    import torch.nn.functional as F
-
     from vrhcf_core import RegistrationConfig
     from vrhcf_core.inference import bf16_supported, fuse_for_inference
     from vrhcf_core.network import network_for
@@ -136,6 +150,151 @@ def time_inference(args) -> int:
     return 0
 
 
+class _PlainFloatNet(nn.Module):
+    """The fp32 inference twin's folded layers as plain `nn.Conv2d` modules (what torch.ao FX
+    quantizes): input transform already applied, (B, R, Lat, Lon) -> (B, D, Lat, 1), the max
+    over longitude taken; the latitude head stays outside (`_Int8Net`)."""
+
+    def __init__(self, twin) -> None:
+        super().__init__()
+        self.pad_3d, self.pad_2d = twin.pad_3d, twin.pad_2d
+        self.layers_3d = nn.ModuleList(
+            nn.Sequential(self._conv(weight, bias, padding=(1, 0), dilation=(1, 1)), nn.ReLU())
+            for weight, bias in zip(twin.weights_3d, twin.biases_3d))
+        self.layers_2d = nn.ModuleList()
+        for (dilation, pad, relu), weight, bias in zip(twin.layout_2d, twin.weights_2d,
+                                                       twin.biases_2d):
+            if pad[0] != pad[1]:
+                raise NotImplementedError(f'uneven latitude padding {pad} (an even kernel)')
+            conv = self._conv(weight, bias, padding=(pad[0], 0), dilation=dilation)
+            self.layers_2d.append(nn.Sequential(conv, nn.ReLU()) if relu else conv)
+
+    @staticmethod
+    def _conv(weight: torch.Tensor, bias: torch.Tensor, *, padding: tuple[int, int],
+              dilation: tuple[int, int]) -> nn.Conv2d:
+        conv = nn.Conv2d(weight.shape[1], weight.shape[0], tuple(weight.shape[2:]),
+                         padding=padding, dilation=dilation)
+        conv.weight.data = weight.detach().float().contiguous().clone()
+        conv.bias.data = bias.detach().float().clone()
+        return conv
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = circular_pad_longitude(x, self.pad_3d, self.pad_3d)
+        for layer in self.layers_3d:
+            x = layer(x)
+        x = circular_pad_longitude(x, *self.pad_2d)
+        for layer in self.layers_2d:
+            x = layer(x)
+        return F.max_pool2d(x, kernel_size=(1, x.shape[3]))
+
+
+class _Int8Net(nn.Module):
+    """Grids (B, R, Lat, Lon) -> L2-normalized descriptors (B, D), as the twins: the twin's input
+    transform, then `body` (a `_PlainFloatNet`, quantized or not), then the twin's float32
+    latitude head (or the max over latitude without one)."""
+
+    def __init__(self, twin, body: nn.Module) -> None:
+        super().__init__()
+        self.grid, self.input_transform = twin.grid, twin.input_transform
+        self.body, self.latitude_head = body, twin.latitude_head
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.float()
+        if self.input_transform == 'sqrt':  # as the twin: not clamped to 0
+            x = x.clamp_min(torch.finfo(torch.float32).tiny).sqrt()
+        x = self.body(x.contiguous(memory_format=torch.channels_last)).float()  # (B, D, Lat, 1)
+        if self.latitude_head is None:
+            x = x.amax(dim=(2, 3))
+        else:
+            x = self.latitude_head(x[..., 0].flatten(1))
+        return F.normalize(x, dim=1)
+
+
+def scan_grids(registrar, paths, side: str = 'target') -> torch.Tensor:
+    """(K, R, Lat, Lon) float32 spherical grids the registrar's network gets for each scan in
+    `paths` described as `side` (loaded as `ScanDataset` loads them), concatenated."""
+    from vrhcf_core.eval.scans import load_scan
+
+    grids: list[np.ndarray] = []
+
+    def capture(batch: np.ndarray) -> np.ndarray:
+        grids.append(np.array(batch, dtype=np.float32))
+        return registrar.extractor(batch)
+
+    for path in paths:
+        registrar._describe_side(load_scan(path), side, capture)
+    return torch.from_numpy(np.concatenate(grids))
+
+
+def batched(model: nn.Module, grids: torch.Tensor, batch_size: int) -> torch.Tensor:
+    """`model` over `grids` in batches of `batch_size`, the outputs concatenated."""
+    return torch.cat([model(grids[first:first + batch_size])
+                      for first in range(0, len(grids), batch_size)])
+
+
+def time_int8(args) -> int:
+    """ms per patch of an int8 copy of the shipped fast network (post-training static
+    quantization, torch.ao FX, calibrated on training-split scans) against the shipped bf16 and
+    fp32 inference twins, and how far each is from the fp32 twin on held-out scans' grids."""
+    from torch.ao.quantization import get_default_qconfig_mapping
+    from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
+
+    from vrhcf_core import Registrar, RegistrationConfig
+    from vrhcf_core.eval.scans import HELDOUT_SCANS, TRAIN_SCANS, find_scans
+    from vrhcf_core.inference import bf16_supported, fuse_for_inference
+
+    by_name = {path.stem: path for path in find_scans(args.root)}
+    # in the split lists' order (varied sensors first), those under --root
+    train = [by_name[name] for name in TRAIN_SCANS if name in by_name][:args.int8_scans]
+    heldout = [by_name[name] for name in HELDOUT_SCANS if name in by_name][:args.int8_scans]
+    if not train or not heldout:
+        print(f'{args.root}: needs training and held-out scans (vrhcf_core.eval.scans); found '
+              f'{len(train)} and {len(heldout)}', file=sys.stderr)
+        return 2
+    registrar = Registrar(RegistrationConfig.preset('fast'), device='cpu')
+    calibration = scan_grids(registrar, train)
+    test = scan_grids(registrar, heldout)
+    net = registrar.extractor.model
+    twin_fp32 = fuse_for_inference(net, 'fp32')
+    models: dict[str, nn.Module] = {}
+    if bf16_supported():
+        models['twin bf16'] = fuse_for_inference(net, 'bf16')
+    plain = _Int8Net(twin_fp32, _PlainFloatNet(twin_fp32).eval()).eval()
+
+    torch.backends.quantized.engine = args.int8_engine
+    prepared = prepare_fx(_PlainFloatNet(twin_fp32).eval(),
+                          get_default_qconfig_mapping(args.int8_engine),
+                          (torch.rand(8, *twin_fp32.grid),))
+    with torch.inference_mode():
+        observe = _Int8Net(twin_fp32, prepared).eval()
+        batched(observe, calibration, args.batch)  # the observers record activation ranges
+    models[f'int8 ({args.int8_engine})'] = _Int8Net(twin_fp32, convert_fx(prepared)).eval()
+    models['twin fp32'] = twin_fp32
+
+    timings = time_models(list(models.values()), num_patches=args.patches,
+                          batch_size=args.batch, repeats=args.repeats, grids=test)
+    with torch.inference_mode():
+        reference = batched(twin_fp32, test, args.batch)  # (N, D)
+        check = F.cosine_similarity(batched(plain, test, args.batch), reference).min().item()
+        print(f'torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch},'
+              f' {min(args.patches, len(test))} patches x {args.repeats} repeats; ms per patch')
+        print(f'calibration: {len(calibration)} grids of {", ".join(p.stem for p in train)}; '
+              f'test: {len(test)} grids of {", ".join(p.stem for p in heldout)} (target side, '
+              f'{(test == 0).float().mean().item():.0%} of the voxels empty); the float32 '
+              f'copy that was quantized vs the fp32 twin: min cosine {check:.6f}')
+        own = torch.arange(len(test))
+        for (name, model), timing in zip(models.items(), timings):
+            descriptors = batched(model, test, args.batch)
+            cosine = F.cosine_similarity(descriptors, reference)
+            self_nn = ((descriptors @ reference.T).argmax(dim=1) == own).float().mean().item()
+            print(f'{name:12s} wall min {timing["wall_min"]:.4f}  median '
+                  f'{timing["wall_median"]:.4f}  cpu min {timing["cpu_min"]:.4f}  cosine to '
+                  f'twin fp32 min {cosine.min().item():.5f}  p1 '
+                  f'{cosine.quantile(0.01).item():.5f}  mean {cosine.mean().item():.5f}  '
+                  f'self-NN {self_nn:.1%}')
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--threads', type=int, default=2, help='torch intra-op threads')
@@ -146,6 +305,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--inference', action='store_true',
                         help="the fast preset's shipped network against its inference twins "
                              '(vrhcf_core/inference.py: fp32 and bf16), then exit')
+    parser.add_argument('--int8', action='store_true',
+                        help='an int8 copy of the shipped fast network (post-training static '
+                             'quantization) against the bf16 and fp32 twins on the grids of '
+                             'real scans, then exit; needs --root')
+    parser.add_argument('--root', metavar='SCANS', default=None,
+                        help='directory of real scans (.npy/.pcd/.ply) for --int8: training-'
+                             'split scans calibrate, held-out ones test')
+    parser.add_argument('--int8-scans', type=int, default=3,
+                        help='--int8: scans per split, at most')
+    parser.add_argument('--int8-engine', default='x86',
+                        choices=[e for e in torch.backends.quantized.supported_engines
+                                 if e != 'none'],
+                        help='--int8: torch.backends.quantized engine (default x86)')
     parser.add_argument('--paper-patches', type=int, default=16,
                         help='patches for the slow paper-size net in batches of 8 (0: skip it)')
     args = parser.parse_args(argv)
@@ -159,6 +331,13 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.inference:
         return time_inference(args)
+    if args.int8:
+        if args.root is None:
+            parser.error('--int8 needs --root SCANS')
+        with warnings.catch_warnings():  # torch.ao.quantization's deprecation notices
+            warnings.filterwarnings('ignore', module=r'torch\.ao')
+            warnings.filterwarnings('ignore', message=r'.*torch\.ao\.quantization.*')
+            return time_int8(args)
     print(f'torch {torch.__version__}, {torch.get_num_threads()} threads, '
           f'batch {args.batch}, {args.patches} patches x {args.repeats} repeats; ms per patch')
     print(f'{"name":12s} {"R,Lat,Lon":10s} {"channels 3d | 2d -> D":40s} '

@@ -18,6 +18,12 @@ reports:
   the later peaks; the RSS swings with every registration in flight); the same for the RSS less
   its file-backed pages (the shared libraries' code: ~170 MB of torch and Open3D).
 
+`--profile` then times the registrar's stages on the same clouds as the node runs them (its
+configuration with the same `-p` parameters, torch on one thread) and prints the CPU budget:
+one registration's CPU with each stage alone on an idle core, against the cores left after
+receiving every cloud and the sensor process, bounds the registrations per second this machine
+can do, and so the share of the pairs that must go stale whatever the scheduling.
+
 `-p name:=value` passes a parameter to the node (repeatable). Needs the ROS environment of
 `make env` (AMENT_PREFIX_PATH=.venv); isolates itself with a random ROS_DOMAIN_ID. The CPU load
 of the machine while it runs is printed (`os.getloadavg`): compare runs at similar load only.
@@ -77,8 +83,10 @@ def main() -> int:
                              "config/fastdds_large_data.xml: clouds over shared memory); '' = "
                              "Fast DDS's default transports")
     parser.add_argument('--profile', action='store_true',
-                        help="after the run, time the registrar's stages on these clouds "
-                             '(in this process, torch on one thread like the node)')
+                        help="after the run, time the registrar's stages on these clouds as "
+                             'the node runs them (its configuration with these -p parameters, '
+                             'torch on one thread, in this process) and print the CPU budget '
+                             'they make')
     parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
                         help='node parameter (repeatable)')
     args = parser.parse_args()
@@ -199,7 +207,9 @@ def main() -> int:
     peer.close()
     if args.profile:
         cams, lids = stream_messages(args.lidar)
-        profile(args.preset, cams, lids)
+        profile(args.preset, cams, lids, args.param,
+                rates=(sent[0] / args.duration, sent[1] / args.duration),
+                pairs_per_s=pairs / args.duration, sensor_cores=own_cpu / streamed_s)
     return 0
 
 
@@ -252,22 +262,57 @@ def publish_streams(lidar: str, duration_s: float, channel) -> None:
     peer.close()
 
 
-def profile(preset: str, cams: list, lids: list, *, repeats: int = 3) -> None:
+def node_config(preset: str, params: list[str]):
+    """The RegistrationConfig a register_node with these ``-p name:=value`` parameters runs
+    (vrhcf_ros.params: the node's keypoint budget, network batch, preprocessing), not the bare
+    preset's."""
+    import yaml
+
+    from vrhcf_ros import params as node_params
+
+    _, base = node_params.base_config(preset)
+    specs = [*node_params.GENERAL_SPECS,
+             *node_params.preprocess_specs('source', base.source_preprocess),
+             *node_params.preprocess_specs('target', base.target_preprocess)]
+    values = {spec.name: spec.default for spec in specs}
+    for param in params:
+        name, _, text = param.partition(':=')
+        if name in values:
+            values[name] = yaml.safe_load(text)  # as rclpy reads a -p value
+    return node_params.registration_config(values, base)
+
+
+def profile(preset: str, cams: list, lids: list, params: list[str], *,
+            rates: tuple[float, float], pairs_per_s: float, sensor_cores: float,
+            repeats: int = 3) -> None:
     """Median seconds per stage of describing one camera and one LiDAR cloud of the stream and
-    of the pair half, as the node runs them (vrhcf_core.Registrar, torch on one thread)."""
+    of the pair half, as the node runs them (its configuration, torch on one thread), and the
+    CPU budget they make: one registration's CPU, alone on an idle core, against the cores left
+    after receiving the clouds and the sensor process, gives the most registrations per second
+    this machine can do and so the least share of the pairs that must go stale."""
+    import rclpy.serialization
+    from sensor_msgs.msg import PointCloud2
     import torch
 
     from msg_adapters import pointcloud2_to_xyz
-    from vrhcf_core import Registrar, RegistrationConfig
+    from vrhcf_core import Registrar
     from vrhcf_core.registrar import default_preset
 
     torch.set_num_threads(1)
-    registrar = Registrar(RegistrationConfig.preset(
-        default_preset() if preset == 'auto' else preset), device='cpu')
+    registrar = Registrar(node_config(default_preset() if preset == 'auto' else preset, params),
+                          device='cpu')
     registrar.warmup()
-    source, target = pointcloud2_to_xyz(cams[0]), pointcloud2_to_xyz(lids[0])
     runs = []
     for _ in range(repeats):
+        started = time.perf_counter()
+        wire = [rclpy.serialization.serialize_message(msg) for msg in (cams[0], lids[0])]
+        serialized = time.perf_counter()
+        for data in wire:  # what rclpy does with every cloud it takes (DDS transport aside)
+            rclpy.serialization.deserialize_message(data, PointCloud2)
+        receive_s = (time.perf_counter() - serialized, serialized - started)
+        started = time.perf_counter()
+        source, target = pointcloud2_to_xyz(cams[0]), pointcloud2_to_xyz(lids[0])
+        decode_s = time.perf_counter() - started
         started = time.perf_counter()
         source_features = registrar.describe(source, side='source')
         source_s = time.perf_counter() - started
@@ -278,9 +323,11 @@ def profile(preset: str, cams: list, lids: list, *, repeats: int = 3) -> None:
         started = time.perf_counter()
         result = registrar.register_features(source_features, target_features)
         runs.append((source_s, target_s, time.perf_counter() - started, source_features.timings,
-                     target_features.timings, result.timings))
-    print(f'profile ({registrar.config.name}, median of {repeats}): camera {len(source)} points '
-          f'-> {len(source_features.points)} after preprocessing, '
+                     target_features.timings, result.timings, decode_s, receive_s[0]))
+    keypoints = registrar.config.keypoints.num_keypoints
+    print(f'profile ({registrar.config.name} as the node runs it: max_keypoints {keypoints}, '
+          f'batch {registrar.config.descriptor.batch_size}; median of {repeats}): camera '
+          f'{len(source)} points -> {len(source_features.points)} after preprocessing, '
           f'{len(source_features.keypoints)} keypoints; LiDAR {len(target)} -> '
           f'{len(target_features.points)}, {len(target_features.keypoints)} keypoints')
     for name, index in (('describe camera', 0), ('describe LiDAR', 1)):
@@ -291,6 +338,20 @@ def profile(preset: str, cams: list, lids: list, *, repeats: int = 3) -> None:
     stages = ', '.join(f'{key} {_median([run[5].get(key, 0.0) for run in runs]):.3f}'
                        for key in pair_keys)
     print(f'  pair half: {_median([run[2] for run in runs]):.3f} s ({stages})')
+    decode, deserialize = _median([run[6] for run in runs]), _median([run[7] for run in runs])
+    per_registration = decode + sum(_median([run[i] for run in runs]) for i in range(3))
+    # both clouds' deserialization, scaled by the stream rates (every cloud is received)
+    receive_cores = deserialize * sum(rates) / 2.0
+    left = os.cpu_count() - receive_cores - sensor_cores
+    most = left / per_registration
+    print(f'  CPU budget: one registration {per_registration:.3f} CPU-s with every stage alone '
+          f'on an idle core (decoding both clouds {decode:.3f}, the two descriptions, the pair '
+          f'half); receiving every cloud costs at least {receive_cores:.2f} cores (rclpy '
+          f'deserializing a camera and a LiDAR cloud: {deserialize:.3f} s, DDS transport not '
+          f'counted) and the sensor process took {sensor_cores:.2f}: the {left:.2f} cores left '
+          f'of {os.cpu_count()} allow at most {most:.1f} registrations/s with perfect '
+          f'parallelism, so at least {max(0.0, 1.0 - most / pairs_per_s):.0%} of the '
+          f'{pairs_per_s:.1f} pairs/s must go stale')
 
 
 if __name__ == '__main__':
