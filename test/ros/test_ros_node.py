@@ -363,3 +363,30 @@ def test_lowering_min_parameters_changes_what_is_accepted(rng):
         result = set_remote('min_inliers', 2)  # the library needs >= 3
         assert not result.successful and 'min_inliers' in result.reason
         assert registrar.acceptance.min_inliers == 5
+
+
+def test_bench_node_profiles_the_configuration_the_node_runs():
+    """benchmarks/bench_node.py --profile times the registrar a node with the same `-p`
+    parameters runs (its keypoint budget, network batch, preprocessing), not the bare preset."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / 'benchmarks' / 'bench_node.py'
+    spec = importlib.util.spec_from_file_location('bench_node_under_test', path)
+    bench_node = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_node)
+    captured = {}
+    parameters = {'preset': 'handcrafted', 'max_keypoints': 700, 'target.voxel_size_m': 0.08,
+                  'source.crop_min': [-3.0, -3.0, -1.0], 'source.crop_max': [3.0, 3.0, 2.0]}
+    with running(registrar_factory=factory_for(GroundTruthRegistrar(T_TARGET_SOURCE), captured),
+                 parameters=parameters):
+        pass
+    node_config = captured['config']
+    assert node_config.keypoints.num_keypoints == 700
+    assert bench_node.node_config('handcrafted', [
+        'max_keypoints:=700', 'target.voxel_size_m:=0.08', 'source.crop_min:=[-3.0, -3.0, -1.0]',
+        'source.crop_max:=[3.0, 3.0, 2.0]']) == node_config
+    defaults = bench_node.node_config('handcrafted', [])
+    assert defaults != node_config
+    assert defaults.keypoints.num_keypoints == params.GENERAL_SPECS[
+        [spec.name for spec in params.GENERAL_SPECS].index('max_keypoints')].default
