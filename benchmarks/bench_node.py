@@ -31,6 +31,7 @@ of the machine while it runs is printed (`os.getloadavg`): compare runs at simil
 from __future__ import annotations
 
 import argparse
+import math
 import multiprocessing
 import os
 from pathlib import Path
@@ -209,7 +210,8 @@ def main() -> int:
         cams, lids = stream_messages(args.lidar)
         profile(args.preset, cams, lids, args.param,
                 rates=(sent[0] / args.duration, sent[1] / args.duration),
-                pairs_per_s=pairs / args.duration, sensor_cores=own_cpu / streamed_s)
+                pairs_per_s=pairs / args.duration, sensor_cores=own_cpu / streamed_s,
+                node_cpu_s=node_cpu / max(int(values['pairs_registered']), 1))
     return 0
 
 
@@ -284,9 +286,11 @@ def node_config(preset: str, params: list[str]):
 
 def profile(preset: str, cams: list, lids: list, params: list[str], *,
             rates: tuple[float, float], pairs_per_s: float, sensor_cores: float,
-            repeats: int = 3) -> None:
-    """Median seconds per stage of describing one camera and one LiDAR cloud of the stream and
-    of the pair half, as the node runs them (its configuration, torch on one thread), and the
+            node_cpu_s: float) -> None:
+    """Median seconds per stage of describing the camera and LiDAR clouds of the stream and of
+    the pair half, over every (camera, LiDAR) combination the stream cycles through (ICP's
+    iterations, and so its time, vary from pair to pair), as the node runs them (its
+    configuration, torch on one thread), and the
     CPU budget they make: one registration's CPU, alone on an idle core, against the cores left
     after receiving the clouds and the sensor process, gives the most registrations per second
     this machine can do and so the least share of the pairs that must go stale."""
@@ -303,15 +307,17 @@ def profile(preset: str, cams: list, lids: list, params: list[str], *,
                           device='cpu')
     registrar.warmup()
     runs = []
-    for _ in range(repeats):
+    combinations = math.lcm(len(cams), len(lids))
+    for index in range(combinations):
+        camera, lidar = cams[index % len(cams)], lids[index % len(lids)]
         started = time.perf_counter()
-        wire = [rclpy.serialization.serialize_message(msg) for msg in (cams[0], lids[0])]
+        wire = [rclpy.serialization.serialize_message(msg) for msg in (camera, lidar)]
         serialized = time.perf_counter()
         for data in wire:  # what rclpy does with every cloud it takes (DDS transport aside)
             rclpy.serialization.deserialize_message(data, PointCloud2)
         receive_s = (time.perf_counter() - serialized, serialized - started)
         started = time.perf_counter()
-        source, target = pointcloud2_to_xyz(cams[0]), pointcloud2_to_xyz(lids[0])
+        source, target = pointcloud2_to_xyz(camera), pointcloud2_to_xyz(lidar)
         decode_s = time.perf_counter() - started
         started = time.perf_counter()
         source_features = registrar.describe(source, side='source')
@@ -326,7 +332,8 @@ def profile(preset: str, cams: list, lids: list, params: list[str], *,
                      target_features.timings, result.timings, decode_s, receive_s[0]))
     keypoints = registrar.config.keypoints.num_keypoints
     print(f'profile ({registrar.config.name} as the node runs it: max_keypoints {keypoints}, '
-          f'batch {registrar.config.descriptor.batch_size}; median of {repeats}): camera '
+          f'batch {registrar.config.descriptor.batch_size}; median over the {len(runs)} '
+          f'(camera, LiDAR) pairs of the stream): last camera '
           f'{len(source)} points -> {len(source_features.points)} after preprocessing, '
           f'{len(source_features.keypoints)} keypoints; LiDAR {len(target)} -> '
           f'{len(target_features.points)}, {len(target_features.keypoints)} keypoints')
@@ -351,7 +358,9 @@ def profile(preset: str, cams: list, lids: list, params: list[str], *,
           f'counted) and the sensor process took {sensor_cores:.2f}: the {left:.2f} cores left '
           f'of {os.cpu_count()} allow at most {most:.1f} registrations/s with perfect '
           f'parallelism, so at least {max(0.0, 1.0 - most / pairs_per_s):.0%} of the '
-          f'{pairs_per_s:.1f} pairs/s must go stale')
+          f'{pairs_per_s:.1f} pairs/s must go stale. The running node spent {node_cpu_s:.3f} '
+          f'CPU-s per registration, receiving included: two stages at once on these cores run '
+          f'slower than each alone')
 
 
 if __name__ == '__main__':
