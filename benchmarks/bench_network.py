@@ -5,6 +5,7 @@
     .venv/bin/python benchmarks/bench_network.py --threads 1     # robust on a busy machine
     .venv/bin/python benchmarks/bench_network.py --threads 1 --inference  # shipped net vs twins
     .venv/bin/python benchmarks/bench_network.py --threads 1 --int8 --root SCANS  # int8 copy
+    .venv/bin/python benchmarks/bench_network.py --threads 1 --int8 --onnx --root SCANS
 
 Prints one row per configuration: grid (R, Lat, Lon), channels, parameters, multiply-adds per
 patch and milliseconds per patch of an eager forward pass in eval mode under
@@ -16,7 +17,10 @@ process CPU time). The paper net is timed on a few small batches only (~30-50 ms
 quantization with torch.ao FX, calibrated on the grids of training-split scans under `--root`)
 against the shipped inference twins (bf16 and fp32), on the grids of held-out scans: ms per
 patch, cosine to the fp32 twin's descriptors and the share of grids whose nearest fp32
-descriptor is their own. A measurement only: the product never runs the int8 copy.
+descriptor is their own. A measurement only: the product never runs the int8 copy. With
+`--onnx` the fp32 twin is also exported to ONNX and run in ONNX Runtime's CPU provider, as it is
+and quantized to int8 (static QDQ, per-channel weights, the same calibration grids); that needs
+`.venv/bin/pip install onnx onnxruntime onnxscript` (not dependencies of the package).
 
 On a machine busy with other processes two OpenMP threads can be several times slower than one
 (a descheduled thread stalls every barrier); one thread's CPU time is then the stable number.
@@ -24,6 +28,7 @@ On a machine busy with other processes two OpenMP threads can be several times s
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import statistics
 import sys
 import time
@@ -232,6 +237,85 @@ def batched(model: nn.Module, grids: torch.Tensor, batch_size: int) -> torch.Ten
                       for first in range(0, len(grids), batch_size)])
 
 
+class _OrtNet(nn.Module):
+    """An ONNX Runtime CPU session as a module: grids (B, R, Lat, Lon) -> descriptors (B, D)."""
+
+    def __init__(self, path, threads: int) -> None:
+        super().__init__()
+        import onnxruntime
+
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = onnxruntime.ExecutionMode.ORT_SEQUENTIAL
+        self.session = onnxruntime.InferenceSession(str(path), options,
+                                                    providers=['CPUExecutionProvider'])
+        self.input_name = self.session.get_inputs()[0].name
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.from_numpy(self.session.run(None, {self.input_name: x.float().numpy()})[0])
+
+
+def onnx_models(net, calibration: torch.Tensor, *, batch_size: int,
+                threads: int) -> dict[str, nn.Module]:
+    """The fp32 twin of ``net`` exported to ONNX (torch.onnx, dynamo) and run by ONNX Runtime,
+    as it is and quantized to int8 (onnxruntime.quantization.quantize_static: QDQ, per-channel
+    int8 weights, uint8 activations calibrated on ``calibration``)."""
+    import contextlib
+    import io
+    import logging
+    import shutil
+    import tempfile
+
+    try:
+        from onnxruntime.quantization import (
+            CalibrationDataReader,
+            QuantFormat,
+            QuantType,
+            quantize_static,
+        )
+    except ImportError as error:
+        raise SystemExit(f'--onnx needs ONNX Runtime and the exporter ({error}): '
+                         '.venv/bin/pip install onnx onnxruntime onnxscript') from None
+    from vrhcf_core.inference import fuse_for_inference
+
+    twin = fuse_for_inference(net, 'fp32')
+    twin.fused_relu = False  # oneDNN's fused convolution + ReLU has no ONNX form
+
+    class Batches(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.first = 0
+
+        def get_next(self):
+            if self.first >= len(calibration):
+                return None
+            batch = calibration[self.first:self.first + batch_size].numpy()
+            self.first += batch_size
+            return {'grids': batch}
+
+    directory = Path(tempfile.mkdtemp(prefix='vrhcf-onnx-'))
+    fp32_path, int8_path = directory / 'twin_fp32.onnx', directory / 'twin_int8.onnx'
+    with contextlib.redirect_stdout(io.StringIO()):  # the exporter's progress lines
+        torch.onnx.export(twin, (calibration[:batch_size],), str(fp32_path), dynamo=True,
+                          input_names=['grids'], output_names=['descriptors'],
+                          dynamic_shapes={'x': {0: torch.export.Dim('batch')}})
+    root_logger = logging.getLogger()
+    # quantize_static logs advice to run quant_pre_process first, whose symbolic shape inference
+    # fails on this graph (an Expand node); it is optional
+    level, root_logger.level = root_logger.level, logging.ERROR
+    try:
+        quantize_static(str(fp32_path), str(int8_path), Batches(), quant_format=QuantFormat.QDQ,
+                        per_channel=True, activation_type=QuantType.QUInt8,
+                        weight_type=QuantType.QInt8)
+    finally:
+        root_logger.setLevel(level)
+    try:  # the sessions hold the models once built
+        return {'onnxrt fp32': _OrtNet(fp32_path, threads),
+                'onnxrt int8': _OrtNet(int8_path, threads)}
+    finally:
+        shutil.rmtree(directory, ignore_errors=True)
+
+
 def time_int8(args) -> int:
     """ms per patch of an int8 copy of the shipped fast network (post-training static
     quantization, torch.ao FX, calibrated on training-split scans) against the shipped bf16 and
@@ -270,6 +354,9 @@ def time_int8(args) -> int:
         batched(observe, calibration, args.batch)  # the observers record activation ranges
     models[f'int8 ({args.int8_engine})'] = _Int8Net(twin_fp32, convert_fx(prepared)).eval()
     models['twin fp32'] = twin_fp32
+    if args.onnx:
+        models.update(onnx_models(net, calibration, batch_size=args.batch,
+                                  threads=torch.get_num_threads()))
 
     timings = time_models(list(models.values()), num_patches=args.patches,
                           batch_size=args.batch, repeats=args.repeats, grids=test)
@@ -314,6 +401,9 @@ def main(argv: list[str] | None = None) -> int:
                              'split scans calibrate, held-out ones test')
     parser.add_argument('--int8-scans', type=int, default=3,
                         help='--int8: scans per split, at most')
+    parser.add_argument('--onnx', action='store_true',
+                        help='--int8: also the fp32 twin in ONNX Runtime, as it is and '
+                             'quantized to int8 (needs onnx, onnxruntime and onnxscript)')
     parser.add_argument('--int8-engine', default='x86',
                         choices=[e for e in torch.backends.quantized.supported_engines
                                  if e != 'none'],
