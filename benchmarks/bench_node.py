@@ -290,10 +290,10 @@ def profile(preset: str, cams: list, lids: list, params: list[str], *,
     """Median seconds per stage of describing the camera and LiDAR clouds of the stream and of
     the pair half, over every (camera, LiDAR) combination the stream cycles through (ICP's
     iterations, and so its time, vary from pair to pair), as the node runs them (its
-    configuration, torch on one thread), and the
-    CPU budget they make: one registration's CPU, alone on an idle core, against the cores left
-    after receiving the clouds and the sensor process, gives the most registrations per second
-    this machine can do and so the least share of the pairs that must go stale."""
+    configuration, torch on one thread), and the CPU budget they make: one registration's CPU,
+    each stage alone on an idle core, against the cores left after receiving the clouds and the
+    sensor process, gives the most registrations per second this machine can do and so the least
+    share of the pairs that must go stale."""
     import rclpy.serialization
     from sensor_msgs.msg import PointCloud2
     import torch
@@ -310,12 +310,12 @@ def profile(preset: str, cams: list, lids: list, params: list[str], *,
     combinations = math.lcm(len(cams), len(lids))
     for index in range(combinations):
         camera, lidar = cams[index % len(cams)], lids[index % len(lids)]
-        started = time.perf_counter()
-        wire = [rclpy.serialization.serialize_message(msg) for msg in (camera, lidar)]
-        serialized = time.perf_counter()
-        for data in wire:  # what rclpy does with every cloud it takes (DDS transport aside)
-            rclpy.serialization.deserialize_message(data, PointCloud2)
-        receive_s = (time.perf_counter() - serialized, serialized - started)
+        deserialize_s = []  # camera, LiDAR: what rclpy does with every cloud it takes
+        for msg in (camera, lidar):
+            wire = rclpy.serialization.serialize_message(msg)
+            started = time.perf_counter()
+            rclpy.serialization.deserialize_message(wire, PointCloud2)
+            deserialize_s.append(time.perf_counter() - started)
         started = time.perf_counter()
         source, target = pointcloud2_to_xyz(camera), pointcloud2_to_xyz(lidar)
         decode_s = time.perf_counter() - started
@@ -329,7 +329,7 @@ def profile(preset: str, cams: list, lids: list, params: list[str], *,
         started = time.perf_counter()
         result = registrar.register_features(source_features, target_features)
         runs.append((source_s, target_s, time.perf_counter() - started, source_features.timings,
-                     target_features.timings, result.timings, decode_s, receive_s[0]))
+                     target_features.timings, result.timings, decode_s, deserialize_s))
     keypoints = registrar.config.keypoints.num_keypoints
     print(f'profile ({registrar.config.name} as the node runs it: max_keypoints {keypoints}, '
           f'batch {registrar.config.descriptor.batch_size}; median over the {len(runs)} '
@@ -345,22 +345,23 @@ def profile(preset: str, cams: list, lids: list, params: list[str], *,
     stages = ', '.join(f'{key} {_median([run[5].get(key, 0.0) for run in runs]):.3f}'
                        for key in pair_keys)
     print(f'  pair half: {_median([run[2] for run in runs]):.3f} s ({stages})')
-    decode, deserialize = _median([run[6] for run in runs]), _median([run[7] for run in runs])
+    decode = _median([run[6] for run in runs])
+    deserialize = [_median([run[7][side] for run in runs]) for side in range(2)]
     per_registration = decode + sum(_median([run[i] for run in runs]) for i in range(3))
-    # both clouds' deserialization, scaled by the stream rates (every cloud is received)
-    receive_cores = deserialize * sum(rates) / 2.0
+    # every cloud of both streams is received, registered or not
+    receive_cores = deserialize[0] * rates[0] + deserialize[1] * rates[1]
     left = os.cpu_count() - receive_cores - sensor_cores
     most = left / per_registration
     print(f'  CPU budget: one registration {per_registration:.3f} CPU-s with every stage alone '
           f'on an idle core (decoding both clouds {decode:.3f}, the two descriptions, the pair '
           f'half); receiving every cloud costs at least {receive_cores:.2f} cores (rclpy '
-          f'deserializing a camera and a LiDAR cloud: {deserialize:.3f} s, DDS transport not '
-          f'counted) and the sensor process took {sensor_cores:.2f}: the {left:.2f} cores left '
-          f'of {os.cpu_count()} allow at most {most:.1f} registrations/s with perfect '
+          f'deserializing a camera cloud {deserialize[0]:.4f} s, a LiDAR cloud '
+          f'{deserialize[1]:.4f} s; DDS transport not counted) and the sensor process took '
+          f'{sensor_cores:.2f}: the {left:.2f} cores left of {os.cpu_count()} allow at most '
+          f'{most:.1f} registrations/s with perfect '
           f'parallelism, so at least {max(0.0, 1.0 - most / pairs_per_s):.0%} of the '
           f'{pairs_per_s:.1f} pairs/s must go stale. The running node spent {node_cpu_s:.3f} '
-          f'CPU-s per registration, receiving included: two stages at once on these cores run '
-          f'slower than each alone')
+          f'CPU-s per registration, receiving included')
 
 
 if __name__ == '__main__':
