@@ -26,6 +26,7 @@
     # RR against time (benchmarks/keypoint_budget.py; README, Speed).
     max_keypoints: 1000
     pipeline: false
+    registration_threads: 1     # 2: two registrations in flight, more pairs/s, higher latency
     feature_threads: 2
     feature_cache.max_clouds: 3 # described clouds kept per input
     feature_cache.max_mb: 128.0

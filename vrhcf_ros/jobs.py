@@ -9,7 +9,7 @@ or ``rejected.pair.registration_input``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import threading
 import time
 import traceback
@@ -51,6 +51,8 @@ class PairJobs:
     now_ns: Callable[[], int]  # the node clock
     reject: Callable[[str, str, str], None] = lambda side, reason, detail: None
     """Counts an input cloud found unusable when decoded: (side, reason key, detail)."""
+    # one accepted result's outputs go out together when several registrations are in flight
+    publish_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def dropped(self, job: Job) -> None:
         """A newer job replaced ``job`` in a pipeline slot."""
@@ -164,12 +166,13 @@ class PairJobs:
                                f'gate ({outcome.text}); keeping the last good transform')
             return False, f'rejected by the quality gate: {outcome.text} ({outcome.summary})'
         # Counted once sent, so a registered count never runs ahead of the outputs.
-        if not self.publication.accepted(outcome, source, target, values):
-            return False, 'node is shutting down'
-        latency_s = (self.now_ns() - source.stamp_ns) / NS_PER_S
-        with self.stats_lock:
-            self.stats.record(outcome, describe_s=job.describe_s, wait_s=job.wait_s)
-            self.stats.record_published(latency_s, time.monotonic())
+        with self.publish_lock:
+            if not self.publication.accepted(outcome, source, target, values):
+                return False, 'node is shutting down'
+            latency_s = (self.now_ns() - source.stamp_ns) / NS_PER_S
+            with self.stats_lock:
+                self.stats.record(outcome, describe_s=job.describe_s, wait_s=job.wait_s)
+                self.stats.record_published(latency_s, time.monotonic())
         estimate, text = outcome.estimate, ''
         if estimate is not None:
             text = (f'; calibration {estimate.num_inliers}/{estimate.num_samples} samples, '

@@ -124,6 +124,14 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
               "true: describe the newest pair's clouds while the previous pair is matched and "
               'published (two worker threads; more throughput with free cores, more peak '
               'memory); false: one worker thread, one pair at a time.', read_only=True),
+    ParamSpec('registration_threads', 1,
+              'Registrations in flight at once, each whole (both clouds, then the pair) in its '
+              'own worker thread; whichever is free takes the newest pair. 1: one at a time, '
+              'its two clouds described at once (feature_threads). More throughput for more '
+              'latency: benchmarks/bench_node.py on 2 cores with 2: 168 pairs registered in 60 '
+              's against 125, latency p95 1.02 s against 0.84. With more than 1, results can be '
+              'published out of stamp order (by less than one registration); not with '
+              'pipeline.', read_only=True, min_value=1, max_value=8),
     ParamSpec('feature_threads', 2,
               "Threads describing a pair's two clouds: 2 = source and target at once, 1 = one "
               'after the other (less peak memory). When this default was chosen, '
@@ -343,6 +351,9 @@ def validate(values: Mapping[str, Any]) -> Optional[str]:
     if values.get('min_input_points', 0) > values.get('max_input_points', math.inf):
         return (f'min_input_points ({values["min_input_points"]}) must be <= max_input_points '
                 f'({values["max_input_points"]})')
+    if values.get('pipeline') and values.get('registration_threads', 1) > 1:
+        return (f'pipeline and registration_threads > 1 ({values["registration_threads"]}) '
+                'cannot be combined: set one of them')
     if values.get('calibration.min_samples', 0) > values.get('calibration.max_samples', math.inf):
         return (f'calibration.min_samples ({values["calibration.min_samples"]}) must be <= '
                 f'calibration.max_samples ({values["calibration.max_samples"]})')

@@ -160,7 +160,9 @@ class RegisterNode(Node):
             self._describer = PairDescriber(
                 self._registrar, cache, {side: self._streams[side].topic for side in
                                          (SOURCE, TARGET)},
-                parallel=self._values['feature_threads'] > 1)
+                # with several registrations in flight each describes its own two clouds
+                parallel=(self._values['feature_threads'] > 1
+                          and self._values['registration_threads'] == 1))
         self._jobs = PairJobs(
             self._registrar, self._estimator, self._describer, self._lifecycle,
             self._publication, self.outputs, self._throttle, self.get_logger(), self._stats,
@@ -170,7 +172,8 @@ class RegisterNode(Node):
         self._worker: Pipeline[Job] = Pipeline(
             self._jobs.process if two_stages or not self._describer else self._jobs.run,
             prepare=self._jobs.prepare if two_stages else None, name='vrhcf-registration',
-            on_error=self._jobs.failed, on_drop=self._jobs.dropped)
+            on_error=self._jobs.failed, on_drop=self._jobs.dropped,
+            threads=1 if two_stages else self._values['registration_threads'])
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         if self._values['warmup'] and hasattr(self._registrar, 'warmup'):

@@ -1,12 +1,13 @@
-"""A single-slot, latest-wins worker thread, and a pipeline of two of them.
+"""A single-slot, latest-wins worker (one or more threads), and a pipeline of two of them.
 
 Registration takes far longer than the gap between sensor frames, so queueing pairs would only
 add latency: the worker holds at most one pending item, and a newer item replaces it (the
-replaced one is counted as a stale drop). The handler runs in the worker thread; exceptions it
-raises are handed to ``on_error`` and never stop the thread. `Pipeline` chains two such stages
-(describe the clouds, then register the pair), so the next pair's clouds are described while
-the current pair is matched. `Replies` lets a service thread wait for the answer of the item it
-submitted, without ever blocking shutdown.
+replaced one is counted as a stale drop). With more than one thread, whichever thread is free
+takes the pending item, so that many items are handled at once. The handler runs in a worker
+thread; exceptions it raises are handed to ``on_error`` and never stop the thread. `Pipeline`
+chains two such stages (describe the clouds, then register the pair), so the next pair's clouds
+are described while the current pair is matched. `Replies` lets a service thread wait for the
+answer of the item it submitted, without ever blocking shutdown.
 """
 from __future__ import annotations
 
@@ -33,35 +34,47 @@ class WorkerStats:
 
 
 class LatestWinsWorker(Generic[T]):
-    """Run ``handler(item)`` in a thread on the newest submitted item."""
+    """Run ``handler(item)`` on the newest submitted item, in one of ``threads`` threads.
+
+    The handler must be safe to run in several threads at once when ``threads`` > 1.
+    """
 
     def __init__(self, handler: Callable[[T], None], *, name: str = 'vrhcf-worker',
                  on_error: Optional[Callable[[Exception], None]] = None,
-                 on_drop: Optional[Callable[[T], None]] = None) -> None:
+                 on_drop: Optional[Callable[[T], None]] = None, threads: int = 1) -> None:
+        if threads < 1:
+            raise ValueError(f'threads must be >= 1, got {threads}')
         self._handler = handler
         self._on_error = on_error
         self._on_drop = on_drop
         self._condition = threading.Condition()
         self._pending: Optional[T] = None
         self._has_pending = False
-        self._busy = False
+        self._running = 0  # handlers in progress
         self._stopping = False
         self.stats = WorkerStats()
         # Daemon: a registration cannot be interrupted, and the process must be able to exit
         # while one is still running (stop() waits only a bounded time for it).
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
+        self._threads = [threading.Thread(target=self._run, daemon=True,
+                                          name=name if threads == 1 else f'{name}-{index}')
+                         for index in range(threads)]
+        for thread in self._threads:
+            thread.start()
+
+    @property
+    def threads(self) -> int:
+        return len(self._threads)
 
     @property
     def busy(self) -> bool:
-        """True while the handler runs."""
+        """True while a handler runs."""
         with self._condition:
-            return self._busy
+            return self._running > 0
 
     @property
     def alive(self) -> bool:
-        """True until the thread has ended (after stop() and any handler in flight)."""
-        return self._thread.is_alive()
+        """True until every thread has ended (after stop() and any handler in flight)."""
+        return any(thread.is_alive() for thread in self._threads)
 
     @property
     def has_pending(self) -> bool:
@@ -94,7 +107,7 @@ class LatestWinsWorker(Generic[T]):
         """Block until nothing is pending or running; False on timeout."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         with self._condition:
-            while self._has_pending or self._busy:
+            while self._has_pending or self._running:
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0.0:
                     return False
@@ -104,7 +117,7 @@ class LatestWinsWorker(Generic[T]):
     def stop(self, *, timeout_s: float = 1.0) -> bool:
         """Refuse new items, drop the pending one and wait up to ``timeout_s`` for the thread.
 
-        Returns True when the thread has ended. A handler still running after the timeout is
+        Returns True when every thread has ended. A handler still running after the timeout is
         left to finish in its daemon thread; callers must make sure it has nothing left to do
         that matters (the node checks its shutdown flag before publishing).
         """
@@ -114,9 +127,11 @@ class LatestWinsWorker(Generic[T]):
                 self._pending = None
                 self._has_pending = False
             self._condition.notify_all()
-        if threading.current_thread() is not self._thread:
-            self._thread.join(timeout_s)
-        return not self._thread.is_alive()
+        deadline = time.monotonic() + timeout_s
+        for thread in self._threads:
+            if thread is not threading.current_thread():
+                thread.join(max(deadline - time.monotonic(), 0.0))
+        return not self.alive
 
     def _run(self) -> None:
         while True:
@@ -128,7 +143,7 @@ class LatestWinsWorker(Generic[T]):
                 item = self._pending
                 self._pending = None
                 self._has_pending = False
-                self._busy = True
+                self._running += 1
             started = time.monotonic()
             try:
                 self._handler(item)
@@ -138,7 +153,7 @@ class LatestWinsWorker(Generic[T]):
                 self._report(error)
             finally:
                 with self._condition:
-                    self._busy = False
+                    self._running -= 1
                     self.stats.processed += 1
                     self.stats.last_duration_s = time.monotonic() - started
                     self._condition.notify_all()
@@ -158,18 +173,23 @@ class Pipeline(Generic[T]):
 
     ``prepare`` returns the item for the second stage, or None when there is nothing left to do
     (it answered or counted the item itself). Each stage holds at most one pending item; an item
-    replaced in either slot goes to ``on_drop``. Without ``prepare`` there is one stage. The
-    interface is LatestWinsWorker's, with ``busy`` true from the moment the first stage takes an
-    item until the second has finished it.
+    replaced in either slot goes to ``on_drop``. Without ``prepare`` there is one stage, run by
+    ``threads`` threads (two stages have one thread each). The interface is LatestWinsWorker's,
+    with ``busy`` true from the moment the first stage takes an item until the second has
+    finished it.
     """
 
     def __init__(self, finish: Callable[[T], None], *,
                  prepare: Optional[Callable[[T], Optional[T]]] = None,
                  name: str = 'vrhcf-worker',
                  on_error: Optional[Callable[[Exception], None]] = None,
-                 on_drop: Optional[Callable[[T], None]] = None) -> None:
+                 on_drop: Optional[Callable[[T], None]] = None, threads: int = 1) -> None:
+        if prepare is not None and threads != 1:
+            raise ValueError(f'a two-stage pipeline runs one thread per stage, got threads='
+                             f'{threads}')
         self._prepare = prepare
-        self.last = LatestWinsWorker(finish, name=name, on_error=on_error, on_drop=on_drop)
+        self.last = LatestWinsWorker(finish, name=name, on_error=on_error, on_drop=on_drop,
+                                     threads=threads)
         self.first = self.last if prepare is None else LatestWinsWorker(
             self._run_first, name=f'{name}-features', on_error=on_error, on_drop=on_drop)
 

@@ -105,6 +105,16 @@ def test_one_stage_without_prepare():
     assert not pipeline.submit(2)  # stopped
 
 
+def test_one_stage_with_threads_and_two_stages_without():
+    pipeline = Pipeline(lambda item: None, name='test', threads=2)
+    try:
+        assert pipeline.last.threads == 2
+    finally:
+        assert pipeline.stop(timeout_s=2.0)
+    with pytest.raises(ValueError, match='one thread per stage'):
+        Pipeline(lambda item: None, prepare=lambda item: item, threads=2)
+
+
 def _wait(predicate, timeout_s=10.0):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

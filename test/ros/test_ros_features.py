@@ -148,3 +148,67 @@ def test_the_node_cache_is_bounded(rng):
         assert cache.stats.evictions == 6
         assert registrar.describes == {'source': 5, 'target': 5}
         assert values_of(under_test)['feature_cache_entries'] == 4
+
+
+class SlowPairRegistrar(DescribingRegistrar):
+    """A DescribingRegistrar whose pair half takes ``pair_delay_s``; ``spans`` records (thread,
+    start, end) of each pair half."""
+
+    def __init__(self, T, *, pair_delay_s: float, **kwargs) -> None:
+        super().__init__(T, **kwargs)
+        self.pair_delay_s = pair_delay_s
+        self.spans: list[tuple[str, float, float]] = []
+        self.pairs_started = 0
+
+    def register_features(self, source, target):
+        import threading
+        import time
+
+        started = time.monotonic()
+        with self._count_lock:
+            self.pairs_started += 1
+        time.sleep(self.pair_delay_s)
+        result = super().register_features(source, target)
+        with self._count_lock:
+            self.spans.append((threading.current_thread().name, started, time.monotonic()))
+        return result
+
+
+def test_two_registration_threads_register_two_pairs_at_once(rng):
+    """registration_threads 2: a pair that arrives while another registers starts at once in
+    the second thread (each thread describes its own two clouds), and both are published."""
+    registrar = SlowPairRegistrar(T_TARGET_SOURCE, pair_delay_s=0.8)
+    parameters = {'warmup': False, 'registration_threads': 2}
+    with running(registrar_factory=factory_for(registrar), parameters=parameters) as (
+            under_test, peer):
+        source_pub, target_pub, transforms = setup_io(peer, under_test)
+        base_ns = peer.node.get_clock().now().nanoseconds
+        stamps = []
+        for index in range(2):
+            source, target = small_clouds(rng)
+            stamps.append(publish_pair(peer, source_pub, target_pub, source, target,
+                                       stamp=offset_stamp(base_ns, 0.2 * index)))
+            # the second pair goes out while the first is in its pair half
+            assert peer.wait_for(lambda n=index + 1: registrar.pairs_started >= n, 10.0)
+        assert peer.wait_for(lambda: len(transforms) >= 2, 15.0)
+        assert sorted((m.header.stamp.sec, m.header.stamp.nanosec) for m in transforms) == [
+            (s.sec, s.nanosec) for s in stamps]
+        (first_thread, _, first_end), (second_thread, second_start, _) = sorted(
+            registrar.spans, key=lambda span: span[1])
+        assert first_thread != second_thread
+        assert second_start < first_end  # in flight together
+        values = values_of(under_test)
+        assert values['pairs_registered'] == 2 and values['pairs_dropped_stale'] == 0
+        # each registration thread described its own clouds (no helper thread for the target)
+        assert {name for _, name in registrar.threads} == {first_thread, second_thread}
+        assert under_test.node.worker.last.threads == 2
+
+
+def test_pipeline_and_several_registration_threads_are_refused():
+    from ros_support import NodeUnderTest
+
+    from vrhcf_ros.register_node import StartupError
+
+    with pytest.raises(StartupError, match='pipeline and registration_threads'):
+        NodeUnderTest(registrar_factory=factory_for(DescribingRegistrar(T_TARGET_SOURCE)),
+                      parameters={'pipeline': True, 'registration_threads': 2})

@@ -116,6 +116,48 @@ def test_worker_stop_idle_is_quick():
     assert worker.stopping
 
 
+def test_worker_threads_run_items_at_once_and_the_newest_waits():
+    """With two threads two items are handled at once; while both run, newer items replace the
+    one pending (stale drops); stop() ends both threads."""
+    started = threading.Semaphore(0)
+    release = threading.Event()
+    seen, dropped = [], []
+    lock = threading.Lock()
+
+    def handler(item):
+        with lock:
+            seen.append(item)
+        started.release()
+        assert release.wait(10.0)
+
+    worker = LatestWinsWorker(handler, on_drop=dropped.append, threads=2)
+    try:
+        assert worker.threads == 2
+        worker.submit('first')
+        assert started.acquire(timeout=5.0)
+        worker.submit('second')  # the other thread takes it while 'first' still runs
+        assert started.acquire(timeout=5.0)
+        assert sorted(seen) == ['first', 'second'] and worker.busy
+        for item in ('a', 'b', 'c'):
+            worker.submit(item)
+        assert worker.has_pending and dropped == ['a', 'b']
+        release.set()
+        assert worker.wait_idle(5.0)
+        assert sorted(seen) == ['c', 'first', 'second']
+        stats = worker.stats
+        assert stats.processed == 3 and stats.dropped_stale == 2
+        assert stats.submitted == stats.processed + stats.dropped_stale
+    finally:
+        release.set()
+        assert worker.stop(timeout_s=2.0)
+    assert not worker.alive
+
+
+def test_worker_threads_must_be_positive():
+    with pytest.raises(ValueError, match='threads must be >= 1'):
+        LatestWinsWorker(lambda item: None, threads=0)
+
+
 # ---------------------------------------------------------------- calibration
 
 
