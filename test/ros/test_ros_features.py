@@ -177,7 +177,7 @@ class SlowPairRegistrar(DescribingRegistrar):
 def test_two_registration_threads_register_two_pairs_at_once(rng):
     """registration_threads 2: a pair that arrives while another registers starts at once in
     the second thread (each thread describes its own two clouds), and both are published."""
-    registrar = SlowPairRegistrar(T_TARGET_SOURCE, pair_delay_s=0.8)
+    registrar = SlowPairRegistrar(T_TARGET_SOURCE, pair_delay_s=2.0)
     parameters = {'warmup': False, 'registration_threads': 2}
     with running(registrar_factory=factory_for(registrar), parameters=parameters) as (
             under_test, peer):
@@ -197,8 +197,9 @@ def test_two_registration_threads_register_two_pairs_at_once(rng):
             registrar.spans, key=lambda span: span[1])
         assert first_thread != second_thread
         assert second_start < first_end  # in flight together
-        values = values_of(under_test)
-        assert values['pairs_registered'] == 2 and values['pairs_dropped_stale'] == 0
+        # counted just after its outputs went out
+        assert peer.wait_for(lambda: values_of(under_test)['pairs_registered'] == 2, 5.0)
+        assert values_of(under_test)['pairs_dropped_stale'] == 0
         # each registration thread described its own clouds (no helper thread for the target)
         assert {name for _, name in registrar.threads} == {first_thread, second_thread}
         assert under_test.node.worker.last.threads == 2
