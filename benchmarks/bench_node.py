@@ -161,7 +161,8 @@ def main() -> int:
           f"{values['source_received']}/{values['target_received']}; pairs {pairs} registered "
           f"{values['pairs_registered']} accepted {values['pairs_accepted']} dropped_stale "
           f"{stale} ({stale / pairs if pairs else float('nan'):.0%} of the pairs) "
-          f"quality_rejects {values['quality_rejected_total']}")
+          f"quality_rejects {values['quality_rejected_total']} errors "
+          f"{values['registration_errors']}")
     for status in streaming_status:  # the input streams: stamp -> callback delay
         stream = {kv.key: kv.value for kv in status.values}
         if 'Largest timestamp delay in window' in stream:
