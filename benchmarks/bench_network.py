@@ -222,9 +222,9 @@ def scan_grids(registrar, paths, side: str = 'target') -> torch.Tensor:
 
     grids: list[np.ndarray] = []
 
-    def capture(batch: np.ndarray) -> np.ndarray:
+    def capture(batch: np.ndarray) -> np.ndarray:  # the grids only: no network run
         grids.append(np.array(batch, dtype=np.float32))
-        return registrar.extractor(batch)
+        return np.zeros((len(batch), registrar.extractor.model.descriptor_dim), np.float32)
 
     for path in paths:
         registrar._describe_side(load_scan(path), side, capture)

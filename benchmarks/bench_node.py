@@ -285,6 +285,27 @@ def node_config(preset: str, params: list[str]):
     return node_params.registration_config(values, base)
 
 
+def node_registrar(preset: str, params: list[str]):
+    """A warmed-up `vrhcf_core.Registrar` as a node with these ``-p`` parameters runs it (its
+    configuration, torch on one thread in the calling thread)."""
+    import torch
+
+    from vrhcf_core import Registrar
+    from vrhcf_core.registrar import default_preset
+
+    torch.set_num_threads(1)
+    registrar = Registrar(node_config(default_preset() if preset == 'auto' else preset, params),
+                          device='cpu')
+    registrar.warmup()
+    return registrar
+
+
+def stream_pairs(cams: list, lids: list) -> list[tuple]:
+    """Every (camera, LiDAR) message combination the cycled streams make, once each."""
+    return [(cams[index % len(cams)], lids[index % len(lids)])
+            for index in range(math.lcm(len(cams), len(lids)))]
+
+
 def profile(preset: str, cams: list, lids: list, params: list[str], *,
             rates: tuple[float, float], pairs_per_s: float, sensor_cores: float,
             node_cpu_s: float) -> None:
@@ -297,20 +318,12 @@ def profile(preset: str, cams: list, lids: list, params: list[str], *,
     share of the pairs that must go stale."""
     import rclpy.serialization
     from sensor_msgs.msg import PointCloud2
-    import torch
 
     from msg_adapters import pointcloud2_to_xyz
-    from vrhcf_core import Registrar
-    from vrhcf_core.registrar import default_preset
 
-    torch.set_num_threads(1)
-    registrar = Registrar(node_config(default_preset() if preset == 'auto' else preset, params),
-                          device='cpu')
-    registrar.warmup()
+    registrar = node_registrar(preset, params)
     runs = []
-    combinations = math.lcm(len(cams), len(lids))
-    for index in range(combinations):
-        camera, lidar = cams[index % len(cams)], lids[index % len(lids)]
+    for camera, lidar in stream_pairs(cams, lids):
         deserialize_s = []  # camera, LiDAR: what rclpy does with every cloud it takes
         for msg in (camera, lidar):
             wire = rclpy.serialization.serialize_message(msg)
@@ -324,8 +337,7 @@ def profile(preset: str, cams: list, lids: list, params: list[str], *,
         source_features = registrar.describe(source, side='source')
         source_s = time.perf_counter() - started
         started = time.perf_counter()
-        target_features = registrar.describe(target, side='target')
-        _ = target_features.tree  # the node builds it while describing too
+        target_features = registrar.describe(target, side='target')  # its KD-tree included
         target_s = time.perf_counter() - started
         started = time.perf_counter()
         result = registrar.register_features(source_features, target_features)

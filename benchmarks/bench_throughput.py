@@ -20,7 +20,6 @@ against the stream's 10 pairs per second: a node registering R pairs per second 
 from __future__ import annotations
 
 import argparse
-import math
 import multiprocessing
 from pathlib import Path
 import sys
@@ -32,19 +31,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'test' / 'support')
 
 
 def _registrar_and_pairs(params: list[str]):
-    from bench_node import node_config, stream_messages
-    import torch
+    from bench_node import node_registrar, stream_messages, stream_pairs
 
     from msg_adapters import pointcloud2_to_xyz
-    from vrhcf_core import Registrar
 
-    torch.set_num_threads(1)
-    registrar = Registrar(node_config('fast', params), device='cpu')
-    registrar.warmup()
     cams, lids = stream_messages('os64')
-    pairs = [(pointcloud2_to_xyz(cams[i % len(cams)]), pointcloud2_to_xyz(lids[i % len(lids)]))
-             for i in range(math.lcm(len(cams), len(lids)))]
-    return registrar, pairs
+    return node_registrar('fast', params), [
+        (pointcloud2_to_xyz(camera), pointcloud2_to_xyz(lidar))
+        for camera, lidar in stream_pairs(cams, lids)]
 
 
 def _run(registrar, pairs, start_at: float, duration_s: float) -> tuple[int, float]:
@@ -58,8 +52,7 @@ def _run(registrar, pairs, start_at: float, duration_s: float) -> tuple[int, flo
     while time.perf_counter() - started < duration_s:
         source, target = pairs[count % len(pairs)]
         source_features = registrar.describe(source, side='source')
-        target_features = registrar.describe(target, side='target')
-        _ = target_features.tree  # the node builds it while describing
+        target_features = registrar.describe(target, side='target')  # its KD-tree included
         registrar.register_features(source_features, target_features)
         count += 1
     return count, time.perf_counter() - started

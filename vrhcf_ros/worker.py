@@ -115,7 +115,7 @@ class LatestWinsWorker(Generic[T]):
             return True
 
     def stop(self, *, timeout_s: float = 1.0) -> bool:
-        """Refuse new items, drop the pending one and wait up to ``timeout_s`` for the thread.
+        """Refuse new items, drop the pending one and wait up to ``timeout_s`` for the threads.
 
         Returns True when every thread has ended. A handler still running after the timeout is
         left to finish in its daemon thread; callers must make sure it has nothing left to do
