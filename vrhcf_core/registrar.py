@@ -12,19 +12,16 @@ an exception; only unusable input (wrong shape, nothing finite) raises `InputErr
 """
 from __future__ import annotations
 
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor, wait
 import copy
 from dataclasses import dataclass, field, replace
 import logging
 from pathlib import Path
-import threading
 import time
 
 import numpy as np
 from scipy.spatial import cKDTree
-import torch
 
+from vrhcf_core.concurrency import HelperThread, SharedBatches, side_threads, with_threads
 from vrhcf_core.config import AcceptanceConfig, RegistrationConfig
 from vrhcf_core.descriptors import (
     DescriptorExtractor,
@@ -60,7 +57,6 @@ ICP_MAX_POINTS = 10000  # ICP only polishes; a random subset is enough and bound
 
 
 SIDES = ('source', 'target')
-_POOL_LOCK = threading.Lock()  # creates the registrars' helper threads
 
 
 @dataclass
@@ -188,7 +184,7 @@ class Registrar:
                                              batch_size=self.config.descriptor.batch_size,
                                              precision=self.config.descriptor.precision)
         self.confidence_model = _load_confidence(self.config)
-        self._pool: ThreadPoolExecutor | None = None  # `register`'s helper thread
+        self._helper = HelperThread('vrhcf-describe')  # `register`'s helper thread
 
     @property
     def acceptance(self) -> AcceptanceConfig:
@@ -210,7 +206,7 @@ class Registrar:
         source, target, _ = synthetic_room_pair()
         kp = self.config.keypoints
         capped = min(kp.num_keypoints, 3000)  # the fast cap; bounds the paper-size preset
-        self._helper()  # the copy below shares the helper thread
+        self._helper.start()  # the copy below shares the helper thread
         warm = copy.copy(self)
         warm.config = replace(self.config, keypoints=replace(
             kp, num_keypoints=capped, min_keypoints=min(kp.min_keypoints, capped)))
@@ -259,35 +255,21 @@ class Registrar:
         through its geometry first runs its network while the other still works on its own;
         with the sides in turn (the network after both geometries) registrations on held-out
         real pairs took 35 ms longer at the median on this project's 2-core CPU. Each side
-        runs torch on half the caller's torch threads (at least 1; `_with_threads`), so the
-        two together use what the caller allows; the pair half runs on all of them. The
-        network's batches of both sides go to whichever of the two threads is free
-        (`_SharedBatches`): a camera view often has twice the keypoints of its LiDAR partner,
-        and the thread done first would otherwise wait. Each side draws from its own random
-        stream, so the result is the same as
-        `register_features(describe(source), describe(target))`.
+        runs torch on half the caller's torch threads (at least 1), so the two together use
+        what the caller allows; the pair half runs on all of them. The network's batches of
+        both sides go to whichever of the two threads is free: a camera view often has twice
+        the keypoints of its LiDAR partner, and the thread done first would otherwise wait
+        (`vrhcf_core.concurrency`). Each side draws from its own random stream, so the result
+        is the same as `register_features(describe(source), describe(target))`.
         """
         start_total = time.perf_counter()
-        threads = _side_threads()
-        network = _SharedBatches(self.extractor, sides=len(SIDES))
-        target_job = self._helper().submit(_with_threads, threads, network.side, self, target,
-                                           'target')
-        try:
-            source_features = _with_threads(threads, network.side, self, source, 'source')
-        except BaseException:
-            wait([target_job])  # the source's error wins, as when the sides ran in turn
-            raise
-        target_features = target_job.result()  # raises the target's error, if any
+        threads = side_threads()
+        network = SharedBatches(self.extractor, sides=len(SIDES))
+        # the source's error wins, as when the sides ran in turn; then the target's, if any
+        source_features, target_features = self._helper.beside(
+            threads, lambda: network.side(self._describe_side, target, 'target'),
+            lambda: with_threads(threads, network.side, self._describe_side, source, 'source'))
         return self.register_features(source_features, target_features, start_time=start_total)
-
-    def _helper(self) -> ThreadPoolExecutor:
-        """The thread that describes the target side in `register`, started on first use."""
-        if self._pool is None:
-            with _POOL_LOCK:
-                if self._pool is None:
-                    self._pool = ThreadPoolExecutor(max_workers=1,
-                                                    thread_name_prefix='vrhcf-describe')
-        return self._pool
 
     def register_features(self, source: CloudFeatures, target: CloudFeatures, *,
                           start_time: float | None = None) -> RegistrationResult:
@@ -343,20 +325,19 @@ class Registrar:
         start = time.perf_counter()
         # the rival (a filter run: torch) in the helper thread, the rest (KD-tree searches) here.
         # On half the threads, as the sides: a second OpenMP team of the caller's size spins on
-        # its cores after each operation and slowed this thread's own filtering by half.
-        rival = self._helper().submit(_with_threads, _side_threads(),
-                                      self._second_hypothesis_inliers, T, corr_source,
-                                      corr_target)
-        try:
-            evidence = compute_evidence(
+        # its cores after each operation and slowed this thread's own filtering by half. An
+        # error here wins; the rival never runs on behind the caller.
+        evidence, second_inliers = self._helper.beside(
+            side_threads(),
+            lambda: self._second_hypothesis_inliers(T, corr_source, corr_target),
+            lambda: compute_evidence(
                 T, corr_source, corr_target, source_keypoints=source_kp,
                 target_keypoints=target_kp, source_sample=source_sample,
                 target_sample=target_sample, target_tree=target_tree,
                 inlier_threshold_m=cfg.pose.inlier_threshold_m,
-                overlap_threshold_m=cfg.acceptance.overlap_threshold_m, second_inliers=0, rng=rng)
-        finally:
-            wait([rival])  # an error here wins; the rival never runs on behind the caller
-        evidence = replace(evidence, second_inliers=rival.result())  # or raises its error
+                overlap_threshold_m=cfg.acceptance.overlap_threshold_m, second_inliers=0,
+                rng=rng))
+        evidence = replace(evidence, second_inliers=second_inliers)
         confidence = (self.confidence_model.predict(evidence.features())
                       if self.confidence_model is not None else 0.0)
         timings['scoring'] = time.perf_counter() - start
@@ -539,106 +520,6 @@ def synthetic_room_pair(seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarr
     T = make_transform(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
                        np.array([0.5, -0.3, 0.1]))
     return source, apply_transform(source, T).astype(np.float32), T
-
-
-@dataclass
-class _Job:
-    """One side's grids in `_SharedBatches`: its batches and their outputs as they finish."""
-
-    grids: np.ndarray
-    batches: list
-    outputs: list
-    done: int = 0
-    error: BaseException | None = None
-
-
-class _SharedBatches:
-    """The network batches of `register`'s two sides, run by whichever of its threads is free.
-
-    Each side calls `side`: its geometry, then `_compute` on its grids, which queues the grids'
-    batches (`DescriptorExtractor.batches`) and runs queued batches, of either side, until its
-    own are done; then the side helps with the other side's batches until no side can add more
-    (each side adds its grids once, or none if it fails or has no network to run). A batch is
-    the same computation whichever thread runs it, so the descriptors equal `describe`'s.
-    """
-
-    def __init__(self, extractor: DescriptorExtractor, *, sides: int) -> None:
-        self._extractor = extractor
-        self._cond = threading.Condition()
-        self._tasks: deque = deque()  # (job, batch index), first in first out
-        self._open = sides  # sides that may still queue batches
-
-    def side(self, registrar: Registrar, points: np.ndarray, side: str) -> CloudFeatures:
-        queued = []  # the side's job, once `_compute` queued it
-        try:
-            if self._extractor.model is None:  # handcrafted: no network batches to share
-                return registrar._describe_side(points, side, self._extractor)
-            return registrar._describe_side(points, side,
-                                            lambda grids: self._compute(grids, queued))
-        finally:
-            if not queued:
-                with self._cond:
-                    self._open -= 1
-                    self._cond.notify_all()
-            self._work(None)  # the other side's batches, until nothing more can come
-
-    def _compute(self, grids: np.ndarray, queued: list) -> np.ndarray:
-        batches = self._extractor.batches(len(grids))
-        job = _Job(grids, batches, [None] * len(batches))
-        with self._cond:
-            self._tasks.extend((job, index) for index in range(len(batches)))
-            queued.append(job)
-            self._open -= 1
-            self._cond.notify_all()
-        self._work(job)
-        if job.error is not None:
-            raise job.error
-        return self._extractor.join(job.outputs)
-
-    def _work(self, until: _Job | None) -> None:
-        """Run queued batches until ``until``'s are all done (None: until none can come)."""
-        while True:
-            with self._cond:
-                while True:
-                    if until is not None and until.done == len(until.batches):
-                        return
-                    if self._tasks:
-                        job, index = self._tasks.popleft()
-                        break
-                    if until is None and self._open == 0:
-                        return
-                    self._cond.wait()
-            try:
-                output = self._extractor.describe_batch(job.grids, job.batches[index])
-            except BaseException as exc:  # the side that owns the batch raises it
-                output = None
-                job.error = job.error or exc
-            with self._cond:
-                job.outputs[index] = output
-                job.done += 1
-                self._cond.notify_all()
-
-
-def _side_threads() -> int:
-    """torch threads for each of `register`'s two concurrent sides: half the caller's."""
-    return max(1, torch.get_num_threads() // 2)
-
-
-def _with_threads(threads: int, function, *args, **kwargs):
-    """``function(*args, **kwargs)`` with torch on ``threads`` intra-op threads in this thread.
-
-    torch's CPU threads are OpenMP's, whose thread count belongs to each calling thread: set
-    here, it holds for this thread's operations only (a helper thread's setting leaves the
-    caller's alone; `test_registrar.py` checks it), and it is restored afterwards.
-    """
-    previous = torch.get_num_threads()
-    if previous == threads:
-        return function(*args, **kwargs)
-    torch.set_num_threads(threads)
-    try:
-        return function(*args, **kwargs)
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _preprocess(points: np.ndarray, cfg, rng, name: str) -> np.ndarray:

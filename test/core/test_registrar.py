@@ -295,7 +295,7 @@ def test_with_threads_sets_torch_threads_for_the_calling_thread_only():
 
     import torch
 
-    from vrhcf_core.registrar import _with_threads
+    from vrhcf_core.concurrency import with_threads
 
     before = torch.get_num_threads()
     torch.set_num_threads(2)
@@ -307,15 +307,15 @@ def test_with_threads_sets_torch_threads_for_the_calling_thread_only():
             return name
 
         helper = threading.Thread(target=lambda: seen.setdefault(
-            'helper_after', (_with_threads(1, probe, 'helper'), torch.get_num_threads())[1]))
+            'helper_after', (with_threads(1, probe, 'helper'), torch.get_num_threads())[1]))
         helper.start()
         helper.join()
         assert seen['helper'] == 1 and seen['helper_after'] == 2
         assert torch.get_num_threads() == 2  # the helper's setting left this thread alone
-        assert _with_threads(1, probe, 'caller') == 'caller'
+        assert with_threads(1, probe, 'caller') == 'caller'
         assert seen['caller'] == 1 and torch.get_num_threads() == 2
         with pytest.raises(ZeroDivisionError):
-            _with_threads(1, lambda: 1 / 0)
+            with_threads(1, lambda: 1 / 0)
         assert torch.get_num_threads() == 2  # restored after an error too
     finally:
         torch.set_num_threads(before)
@@ -376,7 +376,7 @@ def _run_sides(shared, registrar, source, target):
 
     def run(side, points):
         try:
-            results[side] = shared.side(registrar, points, side)
+            results[side] = shared.side(registrar._describe_side, points, side)
         except Exception as exc:  # noqa: BLE001 - the test inspects it
             results[side] = exc
 
@@ -391,14 +391,14 @@ def _run_sides(shared, registrar, source, target):
 
 
 def test_shared_batches_run_both_sides_batches_on_both_threads():
-    from vrhcf_core.registrar import _SharedBatches
+    from vrhcf_core.concurrency import SharedBatches
 
     extractor = _SlowExtractor()
     source = np.arange(40 * 3, dtype=np.float32).reshape(40, 3)
     target = -np.arange(8 * 3, dtype=np.float32).reshape(8, 3)
     # the target's geometry is quick, its thread then runs most of the source's 10 batches
     registrar = _GridsRegistrar({'source': 0.05, 'target': 0.0})
-    got_source, got_target = _run_sides(_SharedBatches(extractor, sides=2), registrar, source,
+    got_source, got_target = _run_sides(SharedBatches(extractor, sides=2), registrar, source,
                                         target)
     np.testing.assert_array_equal(got_source, source.sum(axis=1, keepdims=True))
     np.testing.assert_array_equal(got_target, target.sum(axis=1, keepdims=True))
@@ -406,22 +406,22 @@ def test_shared_batches_run_both_sides_batches_on_both_threads():
 
 
 def test_shared_batches_raise_in_the_owning_side_and_never_hang():
-    from vrhcf_core.registrar import _SharedBatches
+    from vrhcf_core.concurrency import SharedBatches
 
     source = np.arange(40 * 3, dtype=np.float32).reshape(40, 3)
     target = -np.arange(8 * 3, dtype=np.float32).reshape(8, 3)
     registrar = _GridsRegistrar({'source': 0.02, 'target': 0.0})
     # a failing batch of the source, wherever it runs, is the source's error
-    got_source, got_target = _run_sides(_SharedBatches(_SlowExtractor(fail_on=source[8, 0]),
+    got_source, got_target = _run_sides(SharedBatches(_SlowExtractor(fail_on=source[8, 0]),
                                                        sides=2), registrar, source, target)
     assert isinstance(got_source, RuntimeError)
     np.testing.assert_array_equal(got_target, target.sum(axis=1, keepdims=True))
     # a side that fails before it queues anything lets the other finish alone
-    got_source, got_target = _run_sides(_SharedBatches(_SlowExtractor(), sides=2), registrar,
+    got_source, got_target = _run_sides(SharedBatches(_SlowExtractor(), sides=2), registrar,
                                         ValueError('no points'), target)
     assert isinstance(got_source, ValueError)
     np.testing.assert_array_equal(got_target, target.sum(axis=1, keepdims=True))
-    got_source, got_target = _run_sides(_SharedBatches(_SlowExtractor(), sides=2), registrar,
+    got_source, got_target = _run_sides(SharedBatches(_SlowExtractor(), sides=2), registrar,
                                         source, ValueError('no points'))
     np.testing.assert_array_equal(got_source, source.sum(axis=1, keepdims=True))
     assert isinstance(got_target, ValueError)
