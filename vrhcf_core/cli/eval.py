@@ -27,6 +27,9 @@ def add_arguments(parser) -> None:
                         f'side LiDAR against the roof scan, see vrhcf_core/eval/scans.py)')
     parser.add_argument('--pairs-per-scan', type=int, default=2,
                         help='scans: pairs per (scan, variant)')
+    parser.add_argument('--sweeps', type=int, default=1,
+                        help='scans, rig variant: sweeps of the side LiDAR accumulated per pair '
+                             "(a parked car's static scene; see make_rig_pair)")
     parser.add_argument('--scan-overlap', type=float, nargs=2, default=DEFAULT_OVERLAP,
                         metavar=('MIN', 'MAX'), help='scans: overlap range of the crops')
     parser.add_argument('--method', action='append', default=None,
@@ -69,7 +72,7 @@ def load_dataset(args) -> list:
         try:
             pairs = list(ScanDataset(args.root, split=args.split, variants=variants,
                                      pairs_per_scan=args.pairs_per_scan, seed=args.seed,
-                                     overlap=tuple(args.scan_overlap)))
+                                     overlap=tuple(args.scan_overlap), sweeps=args.sweeps))
         except datasets.DatasetError as exc:
             raise ValueError(f'--root/--variants: {exc}') from exc
     else:

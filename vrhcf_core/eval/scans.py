@@ -28,7 +28,10 @@ two variants of itself:
 - 'rig' (`make_rig_pair`, evaluation only): a sparse side LiDAR (16 / 32 rings, tilted 35-55
   deg sideways, mounted beside and below the roof sensor) re-scanning a real roof LiDAR scan;
   source the roof scan within 20-40 m, target the side scan in its own frame, the ground truth
-  the extrinsic, no random motion;
+  the extrinsic, no random motion; `sweeps` N > 1: the side sensor's N sweeps of the static
+  scene (each at its own firing-azimuth phase and with its own range noise, as a spinning LiDAR
+  that is not phase-locked) accumulated by `vrhcf_core.accumulate` (voxel means), the roof the
+  one real scan;
 - both are cropped to overlapping slabs along a random direction of the scan's main plane and
   redrawn until the measured overlap (`vrhcf_core.sim.overlap.measure_overlap`: min of the
   source- and target-side shares within 0.1 m) lies in `overlap`;
@@ -50,6 +53,7 @@ the same place are kept on one side. Training (`vrhcf train --real DIR`) only ev
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
+from dataclasses import replace
 import math
 import os
 from pathlib import Path
@@ -58,6 +62,7 @@ import zlib
 import numpy as np
 from scipy.spatial import cKDTree
 
+from vrhcf_core.accumulate import SweepAccumulator
 from vrhcf_core.eval.datasets import DatasetError, read_point_cloud
 from vrhcf_core.eval.pair_protocol import InMemoryPair
 from vrhcf_core.preprocess import voxel_downsample
@@ -79,6 +84,7 @@ SPLITS = ('train', 'heldout', 'all')
 SCAN_SUFFIXES = ('.npy', '.pcd', '.ply')
 DEFAULT_OVERLAP = (0.2, 0.7)
 RIG_OVERLAP = (0.15, 0.45)  # a side LiDAR sees about a third of what the roof one does
+RIG_SWEEP_VOXEL_M = 0.05  # the side sweeps' accumulation grid (`sweeps` > 1)
 BASE_VOXEL_M = 0.01  # every scan is brought to this grid first (bounds the cost)
 MAX_SCAN_POINTS = 150_000
 # Street-scale scans (90 % of the points farther than STREET_EXTENT_M from the scan's median)
@@ -493,14 +499,23 @@ def make_scan_pair(scan: np.ndarray, *, name: str, variant: str, index: int = 0,
 
 def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
                   overlap: tuple[float, float] = RIG_OVERLAP, max_attempts: int = 30,
-                  scale: float | None = None) -> ScanPair:
+                  scale: float | None = None, sweeps: int = 1,
+                  sweep_voxel_m: float = RIG_SWEEP_VOXEL_M) -> ScanPair:
     """A multi-LiDAR rig pair from one real roof LiDAR scan (N, 3, metres, in the roof
     sensor's frame, z up): source the roof scan within 20-40 m, target what a sparse side LiDAR
     (16 or 32 rings, its spin axis tilted 35-55 deg sideways, mounted 0.6-1.0 m to the side and
     0.3-0.8 m below the roof sensor) would return re-scanning it, in that sensor's own frame.
     T_target_source = T_side_roof: the extrinsic calibration, with no initial guess (no random
     motion is added). Redrawn until the measured overlap (at 1 / scale, as make_scan_pair)
-    lies in `overlap`. name '<scan>/rig/<index>', category 'scans/rig'."""
+    lies in `overlap`. name '<scan>/rig/<index>', category 'scans/rig'.
+
+    `sweeps` N > 1: the target is N sweeps of the side sensor from the same mount (the static
+    scene of a parked car) accumulated on a `sweep_voxel_m` grid (`SweepAccumulator`: voxel
+    means); each sweep fires at its own azimuth phase (uniform over one azimuth step) with its
+    own range noise. The rig (mount, sensor, crop) is the one drawn for sweeps=1, so pairs of
+    one index differ only in the sweeps; meta['rig_sweeps'] holds N."""
+    if sweeps < 1:
+        raise ValueError(f'sweeps must be >= 1, got {sweeps}')
     overlap = check_overlap_range(overlap)
     scale = length_scale(scan) if scale is None else float(scale)
     scan = np.asarray(scan, dtype=np.float64)
@@ -537,11 +552,19 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
                                                                         1.0 / scale))
         measured.append(round(result.overlap, 3))
         if overlap[0] <= result.overlap <= overlap[1]:
+            if sweeps > 1:  # a stream of their own: the rig is that of sweeps=1
+                sweep_rng = np.random.default_rng(np.random.SeedSequence(
+                    [zlib.crc32(name.encode('utf-8')), int(index), int(seed), 0x5EE95]))
+                target = _accumulated_sweeps(scan, lidar, T_roof_side, target, sweeps=sweeps,
+                                             voxel_size_m=sweep_voxel_m, surfel_radius_m=surfel,
+                                             rng=sweep_rng)
             meta = {'scan': name, 'variant': 'rig', 'index': int(index), 'seed': int(seed),
                     'split': scan_split(name), 'attempt': attempt,
                     'overlap_range': list(overlap), 'rig_reach_m': reach_m,
                     'rig_side_rings': rings, 'rig_tilt_deg': tilt_deg,
                     'rig_side_position_m': position.tolist(), 'rig_surfel_radius_m': surfel,
+                    'rig_sweeps': int(sweeps),
+                    'rig_sweep_voxel_m': float(sweep_voxel_m) if sweeps > 1 else None,
                     **result.as_meta(), 'num_source': int(len(source)),
                     'num_target': int(len(target)), 'length_scale': scale}
             return ScanPair(name=f'{name}/rig/{index}', category='scans/rig',
@@ -549,6 +572,21 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
                             T_target_source=T_target_source, meta=meta)
     raise RuntimeError(f'scan {name}: no rig pair with overlap in [{overlap[0]}, {overlap[1]}] '
                        f'after {max_attempts} attempts (measured {measured})')
+
+
+def _accumulated_sweeps(scan: np.ndarray, lidar: SpinningLidar, T_roof_side: np.ndarray,
+                        first: np.ndarray, *, sweeps: int, voxel_size_m: float,
+                        surfel_radius_m: float, rng: np.random.Generator) -> np.ndarray:
+    """`first` (the rig's sweep) and sweeps - 1 more from the same mount, each at a random
+    firing-azimuth phase, accumulated on a `voxel_size_m` grid: (M, 3) float64."""
+    accumulator = SweepAccumulator(voxel_size_m=voxel_size_m)
+    accumulator.add(first)
+    for _ in range(sweeps - 1):
+        phase = float(rng.uniform(0.0, lidar.azimuth_step_deg))
+        sweep = replace(lidar, ring_azimuth_offsets_deg=(phase,) * lidar.num_rings)
+        accumulator.add(sweep.rescan_points(scan, T_roof_side, rng,
+                                            surfel_radius_m=surfel_radius_m).points)
+    return accumulator.cloud().astype(np.float64)
 
 
 def _scaled(T: np.ndarray, factor: float) -> np.ndarray:
@@ -562,9 +600,9 @@ class _LazyScanPair:
     truth and meta are those of the last build."""
 
     def __init__(self, *, path: Path, variant: str, index: int, seed: int,
-                 overlap: tuple[float, float]):
+                 overlap: tuple[float, float], sweeps: int = 1):
         self.path, self.variant, self.index = path, variant, index
-        self.seed, self.overlap = seed, overlap
+        self.seed, self.overlap, self.sweeps = seed, overlap, sweeps
         self.name = f'{path.stem}/{variant}/{index}'
         self.category = f'scans/{variant}'
         self.meta: dict = {'scan': path.stem, 'variant': variant, 'index': index,
@@ -574,7 +612,7 @@ class _LazyScanPair:
     def build(self) -> ScanPair:
         if self.variant == 'rig':
             pair = make_rig_pair(load_scan(self.path), name=self.path.stem, index=self.index,
-                                 seed=self.seed)
+                                 seed=self.seed, sweeps=self.sweeps)
         else:
             pair = make_scan_pair(load_scan(self.path), name=self.path.stem,
                                   variant=self.variant, index=self.index, seed=self.seed,
@@ -594,11 +632,12 @@ class _LazyScanPair:
 
 class ScanDataset:
     """Scan-derived pairs of the scans under `root` in `split` ('train' | 'heldout' | 'all'):
-    `pairs_per_scan` pairs per (scan, variant), built lazily and deterministically."""
+    `pairs_per_scan` pairs per (scan, variant), built lazily and deterministically. `sweeps`:
+    the rig variant's side sweeps per pair (`make_rig_pair`); the other variants have one."""
 
     def __init__(self, root: str | Path, *, split: str = 'heldout',
                  variants: Sequence[str] = VARIANTS, pairs_per_scan: int = 2, seed: int = 0,
-                 overlap: tuple[float, float] = DEFAULT_OVERLAP):
+                 overlap: tuple[float, float] = DEFAULT_OVERLAP, sweeps: int = 1):
         variants = tuple(variants)
         bad = [v for v in variants if v not in ALL_VARIANTS]
         if bad or not variants:
@@ -606,6 +645,8 @@ class ScanDataset:
                                f'{list(variants)}')
         if pairs_per_scan < 1:
             raise DatasetError(f'pairs_per_scan must be >= 1, got {pairs_per_scan}')
+        if sweeps < 1:
+            raise DatasetError(f'sweeps must be >= 1, got {sweeps}')
         self.overlap = check_overlap_range(overlap)
         self.root = Path(root)
         self.split = split
@@ -613,7 +654,7 @@ class ScanDataset:
         if not self.scans:
             raise DatasetError(f'{self.root}: no {split} scans (.npy/.pcd/.ply) found')
         self.pairs = [_LazyScanPair(path=path, variant=variant, index=i, seed=seed,
-                                    overlap=self.overlap)
+                                    overlap=self.overlap, sweeps=sweeps)
                       for path in self.scans for variant in variants
                       for i in range(pairs_per_scan)]
 
