@@ -1,19 +1,24 @@
-"""Time the 3DCCN descriptor network for candidate CPU configurations and the paper preset.
+"""Time the 3DCCN descriptor network: candidate CPU sizes, the inference twins, an int8 copy.
 
-    .venv/bin/python benchmarks/bench_network.py                  # all candidates, 2 threads
-    .venv/bin/python benchmarks/bench_network.py --only config-fast fast-p --paper-patches 0
-    .venv/bin/python benchmarks/bench_network.py --threads 1     # robust on a busy machine
-    .venv/bin/python benchmarks/bench_network.py --threads 1 --inference  # shipped net vs twins
-    .venv/bin/python benchmarks/bench_network.py --threads 1 --int8 --root SCANS  # int8 copy
-    .venv/bin/python benchmarks/bench_network.py --threads 1 --int8 --onnx --root SCANS
+    .venv/bin/python benchmarks/bench_network.py candidates          # all candidates, 2 threads
+    .venv/bin/python benchmarks/bench_network.py candidates --only config-fast fast-p \\
+        --paper-patches 0
+    .venv/bin/python benchmarks/bench_network.py candidates --threads 1  # robust on a busy CPU
+    .venv/bin/python benchmarks/bench_network.py inference --threads 1  # shipped net vs twins
+    .venv/bin/python benchmarks/bench_network.py int8 --threads 1 --root SCANS  # int8 copy
+    .venv/bin/python benchmarks/bench_network.py int8 --threads 1 --onnx --root SCANS
 
-Prints one row per configuration: grid (R, Lat, Lon), channels, parameters, multiply-adds per
-patch and milliseconds per patch of an eager forward pass in eval mode under
+`candidates` prints one row per configuration: grid (R, Lat, Lon), channels, parameters,
+multiply-adds per patch and milliseconds per patch of an eager forward pass in eval mode under
 `torch.inference_mode()`, batched like the pipeline does (wall-clock minimum and median, and
 process CPU time). The paper net is timed on a few small batches only (~30-50 ms per patch on a
 2-core CPU).
 
-`--int8` measures an int8 copy of the fast preset's shipped network (post-training static
+`inference`: the fast preset's shipped network against its inference twins
+(vrhcf_core/inference.py: fp32 and bf16), ms per patch and the twins' least cosine to the
+training network's descriptors.
+
+`int8` measures an int8 copy of the fast preset's shipped network (post-training static
 quantization with torch.ao FX, calibrated on the grids of training-split scans under `--root`)
 against the shipped inference twins (bf16 and fp32), on the grids of held-out scans: ms per
 patch, cosine to the fp32 twin's descriptors and the share of grids whose nearest fp32
@@ -383,52 +388,9 @@ def time_int8(args) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--threads', type=int, default=2, help='torch intra-op threads')
-    parser.add_argument('--patches', type=int, default=1000, help='patches per timed pass')
-    parser.add_argument('--batch', type=int, default=256, help='patches per forward call')
-    parser.add_argument('--repeats', type=int, default=5, help='timed passes after one warm-up')
-    parser.add_argument('--only', nargs='*', default=None, help='candidate names to run')
-    parser.add_argument('--inference', action='store_true',
-                        help="the fast preset's shipped network against its inference twins "
-                             '(vrhcf_core/inference.py: fp32 and bf16), then exit')
-    parser.add_argument('--int8', action='store_true',
-                        help='an int8 copy of the shipped fast network (post-training static '
-                             'quantization) against the bf16 and fp32 twins on the grids of '
-                             'real scans, then exit; needs --root')
-    parser.add_argument('--root', metavar='SCANS', default=None,
-                        help='directory of real scans (.npy/.pcd/.ply) for --int8: training-'
-                             'split scans calibrate, held-out ones test')
-    parser.add_argument('--int8-scans', type=int, default=3,
-                        help='--int8: scans per split, at most')
-    parser.add_argument('--onnx', action='store_true',
-                        help='--int8: also the fp32 twin in ONNX Runtime, as it is and '
-                             'quantized to int8 (needs onnx, onnxruntime and onnxscript)')
-    parser.add_argument('--int8-engine', default='x86',
-                        choices=[e for e in torch.backends.quantized.supported_engines
-                                 if e != 'none'],
-                        help='--int8: torch.backends.quantized engine (default x86)')
-    parser.add_argument('--paper-patches', type=int, default=16,
-                        help='patches for the slow paper-size net in batches of 8 (0: skip it)')
-    args = parser.parse_args(argv)
-
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
+def time_candidates(args) -> int:
+    """ms per patch of every candidate size (``--only`` some), then of the paper-size net."""
     names = args.only if args.only else list(CANDIDATES)
-    unknown = [name for name in names if name not in CANDIDATES]
-    if unknown:
-        parser.error(f'unknown candidates {unknown}; known: {sorted(CANDIDATES)}')
-
-    if args.inference:
-        return time_inference(args)
-    if args.int8:
-        if args.root is None:
-            parser.error('--int8 needs --root SCANS')
-        with warnings.catch_warnings():  # torch.ao.quantization's deprecation notices
-            warnings.filterwarnings('ignore', module=r'torch\.ao')
-            warnings.filterwarnings('ignore', message=r'.*torch\.ao\.quantization.*')
-            return time_int8(args)
     print(f'torch {torch.__version__}, {torch.get_num_threads()} threads, '
           f'batch {args.batch}, {args.patches} patches x {args.repeats} repeats; ms per patch')
     print(f'{"name":12s} {"R,Lat,Lon":10s} {"channels 3d | 2d -> D":40s} '
@@ -444,6 +406,56 @@ def main(argv: list[str] | None = None) -> int:
     (timing,) = time_models([paper], num_patches=args.paper_patches, batch_size=8, repeats=2)
     print(describe('paper', paper, timing), flush=True)
     return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    main_parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = main_parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    timing = argparse.ArgumentParser(add_help=False)
+    timing.add_argument('--threads', type=int, default=2, help='torch intra-op threads')
+    timing.add_argument('--patches', type=int, default=1000, help='patches per timed pass')
+    timing.add_argument('--batch', type=int, default=256, help='patches per forward call')
+    timing.add_argument('--repeats', type=int, default=5,
+                        help='timed passes after one warm-up')
+
+    p = sub.add_parser('candidates', parents=[timing], help='the candidate CPU network sizes')
+    p.add_argument('--only', nargs='*', default=None, choices=sorted(CANDIDATES),
+                   metavar='NAME', help=f'candidate names to run, of {", ".join(CANDIDATES)}')
+    p.add_argument('--paper-patches', type=int, default=16,
+                   help='patches for the slow paper-size net in batches of 8 (0: skip it)')
+
+    sub.add_parser('inference', parents=[timing],
+                   help="the fast preset's shipped network against its inference twins")
+
+    p = sub.add_parser('int8', parents=[timing],
+                       help='an int8 copy of the shipped fast network (post-training static '
+                            'quantization) against the bf16 and fp32 twins on real scans')
+    p.add_argument('--root', metavar='SCANS', required=True,
+                   help='directory of real scans (.npy/.pcd/.ply): training-split scans '
+                        'calibrate, held-out ones test')
+    p.add_argument('--int8-scans', type=int, default=3, help='scans per split, at most')
+    p.add_argument('--onnx', action='store_true',
+                   help='also the fp32 twin in ONNX Runtime, as it is and quantized to int8 '
+                        '(needs onnx, onnxruntime and onnxscript)')
+    p.add_argument('--int8-engine', default='x86',
+                   choices=[e for e in torch.backends.quantized.supported_engines
+                            if e != 'none'],
+                   help='torch.backends.quantized engine (default x86)')
+    return main_parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    if args.command == 'inference':
+        return time_inference(args)
+    if args.command == 'int8':
+        with warnings.catch_warnings():  # torch.ao.quantization's deprecation notices
+            warnings.filterwarnings('ignore', module=r'torch\.ao')
+            warnings.filterwarnings('ignore', message=r'.*torch\.ao\.quantization.*')
+            return time_int8(args)
+    return time_candidates(args)
 
 
 if __name__ == '__main__':

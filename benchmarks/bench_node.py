@@ -1,41 +1,77 @@
-"""Latency and memory of a running register_node under live 10-15 Hz input.
+"""The node's figures: a running register_node under live input, receiving, throughput, adapters.
 
-    .venv/bin/python benchmarks/bench_node.py --preset fast --duration 60
-    .venv/bin/python benchmarks/bench_node.py --preset fast --duration 600 -p torch_threads:=2
+    .venv/bin/python benchmarks/bench_node.py run --preset fast --duration 60 [--profile]
+    .venv/bin/python benchmarks/bench_node.py run --preset fast --duration 600 -p torch_threads:=2
+    .venv/bin/python benchmarks/bench_node.py receive --executor single|multi [--decode]
+    .venv/bin/python benchmarks/bench_node.py throughput [--duration 40] [-p name:=value ...]
+    .venv/bin/python benchmarks/bench_node.py adapters [--repeats 100] [--check]
 
-Streams simulated rig clouds (depth camera 15 Hz organized 640x480 with NaN and rgb, LiDAR
-10 Hz os64 with intensity and ring) into a `register_node` subprocess with best-effort QoS and
-reports:
+The input is the simulated rig's clouds (depth camera 15 Hz organized 640x480 with NaN and rgb,
+LiDAR 10 Hz os64 with intensity and ring; `vrhcf_ros.tools.rig_clouds`), published with
+best-effort QoS from a separate sensor process, as drivers do. `run` and `receive` need the ROS
+environment of `make env` (AMENT_PREFIX_PATH=.venv) and isolate themselves with a random
+ROS_DOMAIN_ID; the CPU load of the machine while they run is printed (`os.getloadavg`):
+compare runs at similar load only. `-p name:=value` passes a parameter to the node (repeatable);
+`throughput` and `run --profile` run the registrar with the configuration such a node runs
+(`node_config`). Every command prints the machine line (CPU, ISA, torch, kernels chosen) after
+its figures.
+
+`run`: streams the clouds into a `register_node` subprocess and reports
 
 - latency from the source cloud's stamp to the transform's arrival here (p50 / p95 / max);
 - the node's counters from /diagnostics: pairs, registered, dropped as stale (and their share of
   the pairs), quality rejects, the per-message feature cache (hit rate = pairs' clouds found
   described / all clouds the pairs needed);
-- the CPU the node and the sensor process (a child process publishing the clouds, as drivers do)
-  used while streaming (cores busy on average);
+- the CPU the node and the sensor process used while streaming (cores busy on average);
 - the node's resident memory, sampled every 0.25 s: min / max, the fitted trend in MB per
   minute after the first 10 s, and the peak of the first and of the second half (a leak raises
   the later peaks; the RSS swings with every registration in flight); the same for the RSS less
-  its file-backed pages (the shared libraries' code: ~170 MB of torch and Open3D).
+  its file-backed pages (the shared libraries' code: ~170 MB of torch and Open3D);
+- the node's start (launch to warmed up) and exit (SIGINT to exit) times.
 
-`--profile` then times the registrar's stages on the same clouds as the node runs them (its
+`run --profile` then times the registrar's stages on the same clouds as the node runs them (its
 configuration with the same `-p` parameters, torch on one thread) and prints the CPU budget:
 one registration's CPU with each stage alone on an idle core, against the cores left after
 receiving every cloud and the sensor process, bounds the registrations per second this machine
 can do, and so the share of the pairs that must go stale whatever the scheduling.
 
-`-p name:=value` passes a parameter to the node (repeatable). Needs the ROS environment of
-`make env` (AMENT_PREFIX_PATH=.venv); isolates itself with a random ROS_DOMAIN_ID. The CPU load
-of the machine while it runs is printed (`os.getloadavg`): compare runs at similar load only.
+`receive`: the CPU a plain rclpy subscriber spends per received cloud. This process subscribes
+to both streams (best effort, the node's input QoS), with the node's heap setting
+(vrhcf_ros.memory.keep_large_blocks), and spins the chosen executor in a thread. `--decode`
+also decodes each cloud (msg_adapters.pointcloud2_to_xyz) in the callback, as the node did
+before it decoded only the clouds it registers. Prints the messages received in the measured
+window, the cores this process kept busy and the CPU milliseconds per message.
+
+`throughput`: registrations per second this CPU sustains on the node's clouds, no ROS involved.
+Each worker registers the stream's (camera, LiDAR) pairs (its 12 combinations in turn) with the
+node's configuration (torch on one thread), whole registrations one after the other: describe
+the camera cloud, describe the LiDAR cloud, the pair half. Three layouts, one after the other:
+one worker thread (what one core does); two worker threads in one process, each with its own
+registrar (what the node could do with two registrations in flight: the GIL and the process's
+allocator are shared); two worker processes (what the two cores do with nothing shared). Prints
+each layout's registrations per second and seconds per registration. Compare the rates against
+the stream's 10 pairs per second: a node registering R pairs per second drops at least
+1 - R / 10 of them as stale.
+
+`adapters`: the PointCloud2 adapters against the foundation issue's budgets (<= 20 ms each).
+Reading: a 640 x 480 organized cloud in the layout pcl_conversions gives PointXYZRGB (x, y, z
+FLOAT32 at 0, 4, 8; rgb at 16; point_step 32) with the real NaN pattern of a Kinect frame (the
+committed fixture frame test/fixtures/kinect_frames.npz upsampled 5 x), as an rclpy message, as
+a rosbags-deserialized message (numpy data) and big-endian with row padding. Writing: 100 000
+points, xyz only and with intensity + rgb. Prints the minimum and median milliseconds per call;
+`--check` exits 1 when a median exceeds its budget.
 """
 from __future__ import annotations
 
 import argparse
+import array
+from collections.abc import Callable
 import math
 import multiprocessing
 import os
 from pathlib import Path
 import random
+import statistics
 import subprocess
 import sys
 import threading
@@ -47,9 +83,85 @@ from vrhcf_core.kernels import machine_summary
 
 os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(101, 200)))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'test' / 'support'))
+ROOT = Path(__file__).resolve().parents[1]
 RSS_PERIOD_S = 0.25
-FASTDDS_PROFILE = Path(__file__).resolve().parents[1] / 'config' / 'fastdds_large_data.xml'
+FASTDDS_PROFILE = ROOT / 'config' / 'fastdds_large_data.xml'
+ADAPTER_BUDGET_MS = 20.0
+KINECT_FIXTURE = ROOT / 'test' / 'fixtures' / 'kinect_frames.npz'  # data, not a test double
+
+
+def use_fastdds_profile(path: str) -> None:
+    """Fast DDS reads this XML profile ('' = its default transports): set before rclpy starts
+    here, and inherited by the processes started from here."""
+    for variable in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE'):
+        if path:
+            os.environ[variable] = path
+        else:
+            os.environ.pop(variable, None)
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float) -> bool:
+    """Poll ``predicate`` until it holds or ``timeout_s`` passed; its last value."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return predicate()
+
+
+class Probe:
+    """This process's ROS side: one node spun in a thread, publishers and subscriptions that
+    keep every message with its arrival time (``time.time()``)."""
+
+    def __init__(self, name: str) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+
+        rclpy.init()
+        self.node = Node(name)
+        self._executor = SingleThreadedExecutor()
+        self._executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._executor.spin, daemon=True)
+        self._thread.start()
+
+    def publisher(self, msg_type, topic: str, qos):
+        return self.node.create_publisher(msg_type, topic, qos)
+
+    def collect(self, msg_type, topic: str, qos) -> list[tuple[float, object]]:
+        """The (arrival, message) pairs of ``topic``, in arrival order (appended as they come)."""
+        received: list[tuple[float, object]] = []
+        self.node.create_subscription(msg_type, topic,
+                                      lambda msg: received.append((time.time(), msg)), qos)
+        return received
+
+    def wait_for_subscribers(self, publisher, timeout_s: float = 15.0) -> bool:
+        return wait_until(lambda: publisher.get_subscription_count() >= 1, timeout_s)
+
+    def close(self) -> None:
+        import rclpy
+
+        self._executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown()
+        self._thread.join(2.0)
+
+
+def _qos(depth: int, *, reliable: bool, latched: bool = False):
+    from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
+
+    from vrhcf_ros.qos import qos_profile
+
+    return qos_profile(depth, ReliabilityPolicy.RELIABLE if reliable
+                       else ReliabilityPolicy.BEST_EFFORT,
+                       DurabilityPolicy.TRANSIENT_LOCAL if latched
+                       else DurabilityPolicy.VOLATILE)
+
+
+def _ros_env() -> dict[str, str]:
+    """The node subprocess's environment: this process's domain, localhost only."""
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
+    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    return env
 
 
 def rss_summary(samples: list[tuple[float, float]], *, settle_s: float = 10.0) -> dict:
@@ -76,49 +188,36 @@ def _number(values: dict, key: str) -> float:
         return float('nan')
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--preset', default='auto')
-    parser.add_argument('--duration', type=float, default=60.0)
-    parser.add_argument('--lidar', default='os64')
-    parser.add_argument('--fastdds-profile', default=str(FASTDDS_PROFILE),
-                        help="Fast DDS XML profile for the node and this publisher (default "
-                             "config/fastdds_large_data.xml: clouds over shared memory); '' = "
-                             "Fast DDS's default transports")
-    parser.add_argument('--profile', action='store_true',
-                        help="after the run, time the registrar's stages on these clouds as "
-                             'the node runs them (its configuration with these -p parameters, '
-                             'torch on one thread, in this process) and print the CPU budget '
-                             'they make')
-    parser.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
-                        help='node parameter (repeatable)')
-    args = parser.parse_args()
-    for variable in ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE'):
-        if args.fastdds_profile:  # before rclpy starts here, and inherited by the node
-            os.environ[variable] = args.fastdds_profile
-        else:
-            os.environ.pop(variable, None)
+def _stamp_s(msg) -> float:
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
+
+def run(args) -> int:
+    """A register_node subprocess under the live streams: latency, counters, CPU, memory."""
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import TransformStamped
     import psutil
-    from ros_support import LATCHED, Peer, ros_env
 
+    from vrhcf_ros.qos import LATCHED
+
+    use_fastdds_profile(args.fastdds_profile)
     node_params = [f'preset:={args.preset}', 'device:=cpu', *args.param]
     command = [sys.executable, '-m', 'vrhcf_ros.register_node', '--ros-args']
     for param in node_params:
         command += ['-p', param]
-    node = subprocess.Popen(command, env=ros_env(), stdout=subprocess.PIPE,
+    launched = time.monotonic()
+    node = subprocess.Popen(command, env=_ros_env(), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(node.stdout), daemon=True).start()
     proc = psutil.Process(node.pid)
-    peer = Peer('latency_probe')
-    transforms = peer.collect(TransformStamped, '/vrhcf_register/transform', LATCHED)
-    diags = peer.collect(DiagnosticArray, '/diagnostics')
-    if not peer.wait_for(lambda: any('warmed up' in line for line in lines), 90):
+    probe = Probe('latency_probe')
+    transforms = probe.collect(TransformStamped, '/vrhcf_register/transform', LATCHED)
+    diags = probe.collect(DiagnosticArray, '/diagnostics', _qos(5, reliable=True))
+    if not wait_until(lambda: any('warmed up' in line for line in lines), 90):
         print(''.join(lines), file=sys.stderr)
         return 1
+    start_s = time.monotonic() - launched
     # The sensors publish from their own process, as drivers do: publishing 5 MB clouds here
     # would hold this process's GIL and delay the arrival times it records.
     context = multiprocessing.get_context('spawn')
@@ -143,17 +242,15 @@ def main() -> int:
     cpu_after, own_after = proc.cpu_times(), sensor_proc.cpu_times()
     streamed_s = time.monotonic() - start
     # The input streams as the node saw them while clouds came (its 5 s windows are empty later).
-    streaming_status = diags[-1].status[1:] if diags else []
+    streaming_status = diags[-1][1].status[1:] if diags else []
     sent, published_until = channel.get(timeout=60)
     sensors.join(10)
-    time.sleep(8.0)
-    rss_after = proc.memory_info().rss / 2**20  # 8 s after the input stopped
+    time.sleep(8.0)  # the figure is the RSS 8 s after the input stopped
+    rss_after = proc.memory_info().rss / 2**20
     load_after = os.getloadavg()
-    arrivals = peer.arrivals['/vrhcf_register/transform']
-    latency = np.array([arrivals[i] - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
-                        for i, m in enumerate(transforms)
-                        if m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 < published_until])
-    values = {kv.key: kv.value for kv in diags[-1].status[0].values}
+    latency = np.array([arrival - _stamp_s(m) for arrival, m in list(transforms)
+                        if _stamp_s(m) < published_until])
+    values = {kv.key: kv.value for kv in diags[-1][1].status[0].values}
     pairs = int(values['pairs'])
     stale = int(values['pairs_dropped_stale'])
     print(f"preset={values['preset']} params {' '.join(args.param) or '(defaults)'}; transport "
@@ -165,6 +262,9 @@ def main() -> int:
           f"{stale} ({stale / pairs if pairs else float('nan'):.0%} of the pairs) "
           f"quality_rejects {values['quality_rejected_total']} errors "
           f"{values['registration_errors']}")
+    print(f"lost in transport (published, not received): camera "
+          f"{sent[0] - int(values['source_received'])}, lidar "
+          f"{sent[1] - int(values['target_received'])}")
     for status in streaming_status:  # the input streams: stamp -> callback delay
         stream = {kv.key: kv.value for kv in status.values}
         if 'Largest timestamp delay in window' in stream:
@@ -193,7 +293,8 @@ def main() -> int:
           f"streamed: min {summary['min']:.0f}, max "
           f"{summary['max']:.0f}, trend {summary['trend_mb_per_min']:+.1f} MB/min after 10 s, "
           f"peak first half {summary['peak_first_half']:.0f}, second half "
-          f"{summary['peak_second_half']:.0f}")
+          f"{summary['peak_second_half']:.0f} (growth "
+          f"{summary['peak_second_half'] - summary['peak_first_half']:+.1f})")
     private = rss_summary(anon)
     print(f"rss less file-backed pages (shared libraries) MiB: min {private['min']:.0f}, max "
           f"{private['max']:.0f}, trend {private['trend_mb_per_min']:+.1f} MB/min")
@@ -207,8 +308,11 @@ def main() -> int:
           f'{load_before[2]:.2f}, after {load_after[0]:.2f} {load_after[1]:.2f} '
           f'{load_after[2]:.2f}')
     node.send_signal(2)
-    print('exit', node.wait(10))
-    peer.close()
+    stopping = time.monotonic()
+    code = node.wait(10)
+    print(f'start (launch to warmed up) {start_s:.1f} s; exit {code} '
+          f'{time.monotonic() - stopping:.2f} s after SIGINT')
+    probe.close()
     if args.profile:
         cams, lids = stream_messages(args.lidar)
         profile(args.preset, cams, lids, args.param,
@@ -220,15 +324,16 @@ def main() -> int:
 
 def stream_messages(lidar: str) -> tuple[list, list]:
     """The simulated rig's clouds: 6 camera and 4 LiDAR PointCloud2 messages, cycled."""
-    from ros_support import camera_msg, lidar_msg, offset_stamp
-
+    from msg_adapters import nanoseconds_to_time
     from vrhcf_core.sim import Rig, SpinningLidar, make_scene, rig_sequence
+    from vrhcf_ros.tools.rig_clouds import camera_msg, lidar_msg
 
     rig = Rig(lidar=SpinningLidar.preset(lidar))
     frames = list(rig_sequence(make_scene(1), duration_s=1.0, rig=rig, seed=1))
-    cams = [camera_msg(f.data, 'camera_depth_optical_frame', offset_stamp(0, 1.0))
+    one_s = 1_000_000_000  # stamped again as they are sent
+    cams = [camera_msg(f.data, 'camera_depth_optical_frame', nanoseconds_to_time(one_s))
             for f in frames if f.sensor == 'camera'][:6]
-    lids = [lidar_msg(f.data, 'lidar', offset_stamp(0, 1.0))
+    lids = [lidar_msg(f.data, 'lidar', nanoseconds_to_time(one_s))
             for f in frames if f.sensor == 'lidar'][:4]
     return cams, lids
 
@@ -238,17 +343,15 @@ def publish_streams(lidar: str, duration_s: float, channel) -> None:
 
     Puts 'streaming' on ``channel`` when the node subscribes, then ((camera, lidar) sent, the
     wall time publishing ended) after ``duration_s``."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / 'test' / 'support'))
-    from ros_support import BEST_EFFORT, Peer
     from sensor_msgs.msg import PointCloud2
 
     cams, lids = stream_messages(lidar)
-    peer = Peer('sensors')
-    source_pub = peer.publisher(PointCloud2, 'source/points', BEST_EFFORT)
-    target_pub = peer.publisher(PointCloud2, 'target/points', BEST_EFFORT)
-    peer.wait_for_subscribers(source_pub)
-    peer.wait_for_subscribers(target_pub)
-    time.sleep(1.0)
+    probe = Probe('sensors')
+    source_pub = probe.publisher(PointCloud2, 'source/points', _qos(5, reliable=False))
+    target_pub = probe.publisher(PointCloud2, 'target/points', _qos(5, reliable=False))
+    probe.wait_for_subscribers(source_pub)
+    probe.wait_for_subscribers(target_pub)
+    time.sleep(1.0)  # the subscribers' side of the match settles: no condition to wait on here
     channel.put('streaming')
     start = time.monotonic()
     # per stream: publisher, frames, period (camera 15 Hz, LiDAR 10 Hz), next due time, sent
@@ -259,12 +362,219 @@ def publish_streams(lidar: str, duration_s: float, channel) -> None:
             pub, frames, period, due, sent = stream
             if now >= due:
                 msg = frames[sent % len(frames)]
-                msg.header.stamp = peer.node.get_clock().now().to_msg()
+                msg.header.stamp = probe.node.get_clock().now().to_msg()
                 pub.publish(msg)
                 stream[3:] = [due + period, sent + 1]
         time.sleep(max(0.0, min(s[3] for s in streams) - time.monotonic()))
     channel.put(((streams[0][4], streams[1][4]), time.time()))
-    peer.close()
+    probe.close()
+
+
+def receive(args) -> int:
+    """CPU a plain rclpy subscriber spends per received cloud: executor kind, decoding or not."""
+    use_fastdds_profile(args.fastdds_profile)
+    import psutil
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import PointCloud2
+
+    from msg_adapters import pointcloud2_to_xyz
+    from vrhcf_ros.memory import keep_large_blocks
+    from vrhcf_ros.qos import input_qos
+
+    keep_large_blocks(32 << 20)
+    rclpy.init()
+    node = Node('receive_probe')
+    received = [0]
+
+    def on_cloud(msg) -> None:
+        received[0] += 1
+        if args.decode:
+            pointcloud2_to_xyz(msg)
+
+    for side in ('source', 'target'):
+        node.create_subscription(PointCloud2, f'{side}/points', on_cloud,
+                                 input_qos(reliable=False, depth=5))
+    executor = (MultiThreadedExecutor(num_threads=4) if args.executor == 'multi'
+                else SingleThreadedExecutor())
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+
+    context = multiprocessing.get_context('spawn')
+    channel = context.Queue()
+    sensors = context.Process(target=publish_streams,
+                              args=(args.lidar, args.duration + 2.0, channel))
+    sensors.start()
+    if channel.get(timeout=120) != 'streaming':
+        return 1
+    me = psutil.Process()
+    time.sleep(1.0)  # settle: the first clouds' allocations are not the steady state measured
+    cpu_before, count_before, started = me.cpu_times(), received[0], time.monotonic()
+    time.sleep(args.duration)  # the measured window
+    cpu_after, count_after, elapsed = me.cpu_times(), received[0], time.monotonic() - started
+    cpu = cpu_after.user + cpu_after.system - cpu_before.user - cpu_before.system
+    messages = count_after - count_before
+    print(f'executor {args.executor}, decode {args.decode}: {messages} clouds in {elapsed:.0f} s, '
+          f'{cpu / elapsed:.3f} cores, {1000 * cpu / max(messages, 1):.2f} ms of CPU per cloud')
+    channel.get(timeout=60)
+    sensors.join(10)
+    print(machine_summary(), file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)  # the executor thread spins until the process ends
+
+
+def _throughput_worker(params: list[str]):
+    """A node-configured registrar and the stream's (camera, LiDAR) pairs as xyz arrays."""
+    from msg_adapters import pointcloud2_to_xyz
+
+    cams, lids = stream_messages('os64')
+    return node_registrar('fast', params), [
+        (pointcloud2_to_xyz(camera), pointcloud2_to_xyz(lidar))
+        for camera, lidar in stream_pairs(cams, lids)]
+
+
+def _registrations(registrar, pairs, start_at: float, duration_s: float) -> tuple[int, float]:
+    """(registrations, seconds) of whole registrations from ``start_at`` for ``duration_s``."""
+    import torch
+
+    torch.set_num_threads(1)  # per thread: OpenMP's thread count belongs to the calling thread
+    while time.time() < start_at:  # every worker starts at the same wall time
+        time.sleep(0.005)
+    count, started = 0, time.perf_counter()
+    while time.perf_counter() - started < duration_s:
+        source, target = pairs[count % len(pairs)]
+        source_features = registrar.describe(source, side='source')
+        target_features = registrar.describe(target, side='target')  # its KD-tree included
+        registrar.register_features(source_features, target_features)
+        count += 1
+    return count, time.perf_counter() - started
+
+
+def _throughput_process(params: list[str], start_at: float, duration_s: float, results) -> None:
+    registrar, pairs = _throughput_worker(params)
+    results.put(_registrations(registrar, pairs, start_at, duration_s))
+
+
+def _report_rate(name: str, runs: list[tuple[int, float]]) -> None:
+    rates = [count / seconds for count, seconds in runs]
+    each = sum(seconds for _, seconds in runs) / max(sum(count for count, _ in runs), 1)
+    print(f'{name:28s} {sum(rates):5.2f} registrations/s ({" + ".join(f"{r:.2f}" for r in rates)}'
+          f'), {each:.3f} s per registration in each worker', flush=True)
+
+
+def throughput(args) -> int:
+    """Registrations per second on the node's clouds: one thread, two, two processes."""
+    setup_s = 20.0  # time for the workers to build their registrars before they start together
+    workers = [_throughput_worker(args.param) for _ in range(2)]
+    _report_rate('one thread', [_registrations(*workers[0], time.time(), args.duration)])
+
+    results: list = [None, None]
+    start_at = time.time() + 1.0
+
+    def thread(index: int) -> None:
+        results[index] = _registrations(*workers[index], start_at, args.duration)
+
+    threads = [threading.Thread(target=thread, args=(index,)) for index in range(2)]
+    for worker in threads:
+        worker.start()
+    for worker in threads:
+        worker.join()
+    _report_rate('two threads, one process', results)
+    workers.clear()  # their memory back before the processes start
+
+    context = multiprocessing.get_context('spawn')
+    queue = context.Queue()
+    start_at = time.time() + setup_s
+    processes = [context.Process(target=_throughput_process,
+                                 args=(args.param, start_at, args.duration, queue))
+                 for _ in range(2)]
+    for process in processes:
+        process.start()
+    runs = [queue.get(timeout=setup_s + args.duration + 120.0) for _ in processes]
+    for process in processes:
+        process.join(10.0)
+    _report_rate('two processes', runs)
+    return 0
+
+
+def kinect_like_cloud(*, big_endian: bool = False, row_padding: int = 0):
+    """A 480 x 640 PointXYZRGB-layout rclpy PointCloud2 with a real Kinect NaN pattern."""
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    with np.load(KINECT_FIXTURE) as archive:
+        key = next(k for k in archive.files if k.endswith('_xyz'))
+        xyz = archive[key].repeat(5, axis=0).repeat(5, axis=1)  # (480, 640, 3)
+        color = archive[key.replace('_xyz', '_color')].repeat(5, axis=0).repeat(5, axis=1)
+    height, width, _ = xyz.shape
+    order = '>' if big_endian else '<'
+    record = np.zeros((height, width), dtype=np.dtype({
+        'names': ['x', 'y', 'z', 'rgb'], 'formats': [order + 'f4'] * 3 + [order + 'u4'],
+        'offsets': [0, 4, 8, 16], 'itemsize': 32}))
+    record['x'], record['y'], record['z'] = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    record['rgb'] = color
+    rows = np.zeros((height, width * 32 + row_padding), dtype=np.uint8)
+    rows[:, :width * 32] = record.view(np.uint8).reshape(height, -1)
+    msg = PointCloud2(height=height, width=width, point_step=32, row_step=rows.shape[1],
+                      is_bigendian=big_endian, is_dense=False)
+    msg.fields = [PointField(name=n, offset=o, datatype=d, count=1)
+                  for n, o, d in (('x', 0, 7), ('y', 4, 7), ('z', 8, 7), ('rgb', 16, 7))]
+    data = array.array('B')
+    data.frombytes(rows.tobytes())
+    msg.data = data
+    return msg
+
+
+def as_rosbags(msg):
+    """The same message serialized by rclpy and deserialized by rosbags (numpy uint8 data)."""
+    from rclpy.serialization import serialize_message
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    return store.deserialize_cdr(serialize_message(msg), 'sensor_msgs/msg/PointCloud2')
+
+
+def time_ms(func: Callable[[], object], repeats: int) -> tuple[float, float]:
+    func()  # warm-up
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        func()
+        samples.append((time.perf_counter() - start) * 1e3)
+    return min(samples), statistics.median(samples)
+
+
+def adapters(args) -> int:
+    """The PointCloud2 adapters per call against a 20 ms budget."""
+    from msg_adapters import pointcloud2_to_array, pointcloud2_to_xyz, xyz_to_pointcloud2
+
+    cloud = kinect_like_cloud()
+    cloud_bag = as_rosbags(cloud)
+    cloud_be = kinect_like_cloud(big_endian=True, row_padding=64)
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(100_000, 3))  # float64, converted on write
+    intensity = rng.random(100_000).astype(np.float32)
+    rgb = rng.integers(0, 2**24, 100_000, dtype=np.uint32)
+    finite = len(pointcloud2_to_xyz(cloud))
+
+    cases = [
+        (f'read xyz 640x480 rclpy ({finite} finite)', lambda: pointcloud2_to_xyz(cloud)),
+        ('read xyz 640x480 rosbags', lambda: pointcloud2_to_xyz(cloud_bag)),
+        ('read xyz 640x480 big-endian, row padding', lambda: pointcloud2_to_xyz(cloud_be)),
+        ('read all fields 640x480 (structured)', lambda: pointcloud2_to_array(cloud)),
+        ('write 100k xyz', lambda: xyz_to_pointcloud2(points, 'map', 1.0)),
+        ('write 100k xyz + intensity + rgb', lambda: xyz_to_pointcloud2(
+            points, 'map', 1.0, {'intensity': intensity, 'rgb': rgb})),
+    ]
+    over = False
+    print(f'{"case":48s} {"min ms":>8s} {"median ms":>10s}  budget {ADAPTER_BUDGET_MS:.0f} ms')
+    for name, func in cases:
+        best, median = time_ms(func, args.repeats)
+        verdict = 'ok' if median <= ADAPTER_BUDGET_MS else 'OVER'
+        over |= median > ADAPTER_BUDGET_MS
+        print(f'{name:48s} {best:8.2f} {median:10.2f}  {verdict}')
+    return 1 if over and args.check else 0
 
 
 def node_config(preset: str, params: list[str]):
@@ -377,6 +687,54 @@ def profile(preset: str, cams: list, lids: list, params: list[str], *,
           f'parallelism, so at least {max(0.0, 1.0 - most / pairs_per_s):.0%} of the '
           f'{pairs_per_s:.1f} pairs/s must go stale. The running node spent {node_cpu_s:.3f} '
           f'CPU-s per registration, receiving included')
+
+
+def parser() -> argparse.ArgumentParser:
+    main_parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = main_parser.add_subparsers(dest='command', required=True, metavar='COMMAND')
+    streams = argparse.ArgumentParser(add_help=False)  # the sensor process's options
+    streams.add_argument('--lidar', default='os64')
+    streams.add_argument('--fastdds-profile', default=str(FASTDDS_PROFILE),
+                         help="Fast DDS XML profile for the node and the sensor process (default"
+                              ' config/fastdds_large_data.xml: clouds over shared memory); '
+                              "'' = Fast DDS's default transports")
+    node = argparse.ArgumentParser(add_help=False)
+    node.add_argument('-p', '--param', action='append', default=[], metavar='NAME:=VALUE',
+                      help='node parameter (repeatable)')
+
+    p = sub.add_parser('run', parents=[streams, node],
+                       help='a register_node under live camera and LiDAR streams')
+    p.add_argument('--preset', default='auto')
+    p.add_argument('--duration', type=float, default=60.0)
+    p.add_argument('--profile', action='store_true',
+                   help="after the run, time the registrar's stages on these clouds as the "
+                        'node runs them (its configuration with these -p parameters, torch on '
+                        'one thread, in this process) and print the CPU budget they make')
+
+    p = sub.add_parser('receive', parents=[streams],
+                       help='CPU per received cloud in a plain rclpy subscriber')
+    p.add_argument('--executor', choices=('single', 'multi'), default='single',
+                   help='SingleThreadedExecutor, or MultiThreadedExecutor(4) as the node')
+    p.add_argument('--decode', action='store_true', help='decode every cloud on arrival')
+    p.add_argument('--duration', type=float, default=20.0)
+
+    p = sub.add_parser('throughput', parents=[node],
+                       help="registrations/s on the node's clouds: one thread, two, two "
+                            'processes')
+    p.add_argument('--duration', type=float, default=40.0, help='seconds per layout')
+
+    p = sub.add_parser('adapters', help='the PointCloud2 adapters against a 20 ms budget')
+    p.add_argument('--repeats', type=int, default=30)
+    p.add_argument('--check', action='store_true', help='exit 1 if a median is over budget')
+    return main_parser
+
+
+COMMANDS = {'run': run, 'receive': receive, 'throughput': throughput, 'adapters': adapters}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    return COMMANDS[args.command](args)
 
 
 if __name__ == '__main__':

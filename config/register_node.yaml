@@ -23,7 +23,7 @@
     # describes a pair's two clouds at once; pipeline: true also describes the newest pair while
     # the previous one is matched (on 2 cores it slowed every stage: higher latency).
     # max_keypoints caps the larger cloud's keypoints (0 = the preset's 3000): 1000 is the knee of
-    # RR against time (benchmarks/keypoint_budget.py; vrhcf_core/weights/MODEL_CARD.md).
+    # RR against time (benchmarks/bench_register.py keypoints; vrhcf_core/weights/MODEL_CARD.md).
     max_keypoints: 1000
     pipeline: false
     registration_threads: 1     # 2: two registrations in flight, more pairs/s, higher latency

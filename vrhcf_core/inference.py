@@ -1,8 +1,8 @@
 """The trained 3DCCN as an inference-only network: BatchNorm folded, padding hoisted, bf16 on CPU.
 
 `CylindricalConvNet` is the training network. At inference these cost more than they need to
-on a CPU (measured by `benchmarks/bench_network.py --inference`, one thread, 3000 patches
-of the `fast` grid):
+on a CPU (measured by `benchmarks/bench_network.py inference`, one thread, 3000 patches of
+the `fast` grid):
 
 - every layer wraps longitude by concatenation (a copy of the whole activation per layer, a
   quarter of the time) — here each stage wraps once by the stage's total reach and the layers

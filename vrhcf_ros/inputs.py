@@ -45,9 +45,9 @@ class Cloud:
 
     Its points are decoded on first use of `xyz`, in the thread that uses them: a node fed at
     sensor rates receives far more clouds than it registers, and decoding one (a strided copy
-    and the finite filter) costs about as much CPU as receiving it (benchmarks/bench_receive.py).
-    Decoding happens once (thread safe); when fewer than ``min_points`` points are finite, `xyz`
-    raises InputRejected('too_few_points') every time it is read.
+    and the finite filter) costs about as much CPU as receiving it (`benchmarks/bench_node.py
+    receive`). Decoding happens once (thread safe); when fewer than ``min_points`` points are
+    finite, `xyz` raises InputRejected('too_few_points') every time it is read.
     """
 
     __slots__ = ('frame_id', 'stamp', 'stamp_ns', 'received_s', '_xyz', '_layout', '_min_points',

@@ -16,7 +16,7 @@ the high-water mark of every arena and stays there:
   glibc's defaults and 7.4 ms with the buffers reused from the heap. The memory stays in the
   heap until `trim_heap`, which the node runs after each registration, or until more than
   ``trim_above`` bytes are free at the heap's top (the node: 16 MB; with 64 MB the node's RSS
-  peaked about 25 MB higher in `benchmarks/bench_node.py --duration 60`, 571-582 against
+  peaked about 25 MB higher in `benchmarks/bench_node.py run --duration 60`, 571-582 against
   548-562 MB, for about 0.1-0.2 s more latency at p95, in two runs each).
 
 Both are no-ops returning False where glibc is not the allocator (musl, macOS, Windows).

@@ -91,7 +91,7 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('max_keypoints', 1000,
               "Keypoint budget per cloud (the cap of the larger cloud; a depth camera's view "
               "reaches the keypoint spacing first); 0 = the preset's (fast: 3000). 1000 is the "
-              'knee of RR against time (benchmarks/keypoint_budget.py; '
+              'knee of RR against time (benchmarks/bench_register.py keypoints; '
               'vrhcf_core/weights/MODEL_CARD.md, on the AMX development CPU): held-out real pairs '
               'RR 75.9 % at 0.54 s against 77.8 % at 0.68 s with 3000; a LiDAR cloud is '
               'described in about a third of the time.', read_only=True, min_value=0,

@@ -607,7 +607,7 @@ def main(args: list[str] | None = None, *,
     limit_arenas(MALLOC_ARENAS)
     # The executor thread releases and retakes the GIL many times per message; behind a
     # registration thread each retake waits out the switch interval (a convoy), which starved
-    # the executor. benchmarks/bench_node.py --duration 60, two runs each: latency p95 1.60 /
+    # the executor. benchmarks/bench_node.py run --duration 60, two runs each: latency p95 1.60 /
     # 2.10 s at Python's 5 ms, 1.32 / 1.69 s at 0.5 ms, with 17 % more pairs registered.
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     keep_large_blocks(HEAP_BLOCKS_UP_TO, trim_above=HEAP_TRIM_ABOVE)

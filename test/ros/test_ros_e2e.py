@@ -16,9 +16,7 @@ import pytest
 from ros_support import (
     LATCHED,
     NODE,
-    camera_msg,
     diagnostics_values,
-    lidar_msg,
     offset_stamp,
     rotation_error_deg,
     running,
@@ -29,6 +27,7 @@ from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import transform_to_matrix
 from vrhcf_core.calibration import load_calibration
+from vrhcf_ros.tools.rig_clouds import camera_msg, lidar_msg
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

@@ -366,7 +366,7 @@ def test_lowering_min_parameters_changes_what_is_accepted(rng):
 
 
 def test_bench_node_profiles_the_configuration_the_node_runs():
-    """benchmarks/bench_node.py --profile times the registrar a node with the same `-p`
+    """benchmarks/bench_node.py run --profile times the registrar a node with the same `-p`
     parameters runs (its keypoint budget, network batch, preprocessing), not the bare preset."""
     import importlib.util
     from pathlib import Path

@@ -154,26 +154,6 @@ def setup_io(peer, under_test, qos=BEST_EFFORT):
     return source_pub, target_pub, transforms
 
 
-def camera_msg(frame, frame_id: str, stamp) -> Any:
-    """An organized 640 x 480-like cloud with NaN holes and packed rgb, like a driver's."""
-    from msg_adapters import pack_rgb
-
-    height, width, _ = frame.points.shape
-    flat = frame.points.reshape(-1, 3)  # (H * W, 3), NaN where there is no depth
-    msg = xyz_to_pointcloud2(flat, frame_id, stamp,
-                             extra_fields={'rgb': pack_rgb(frame.rgb.reshape(-1, 3))})
-    msg.height, msg.width = height, width
-    msg.row_step = width * msg.point_step
-    msg.is_dense = False
-    return msg
-
-
-def lidar_msg(scan, frame_id: str, stamp) -> Any:
-    """A LiDAR cloud with intensity and ring fields."""
-    return xyz_to_pointcloud2(scan.points, frame_id, stamp, extra_fields={
-        'intensity': scan.intensity.astype(np.float32), 'ring': scan.ring.astype(np.uint16)})
-
-
 def offset_stamp(base_ns: int, offset_s: float):
     from builtin_interfaces.msg import Time
 
