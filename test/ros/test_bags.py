@@ -13,7 +13,6 @@ from pathlib import Path
 import subprocess
 import sys
 import threading
-import time
 
 import bag_support as bs
 import numpy as np
@@ -404,10 +403,9 @@ def test_player_loop_and_clock(ros, tmp_path):
     stop = threading.Event()
 
     def watch():
-        while not stop.is_set():
-            if sum(1 for p in publications if p[0] == bs.SOURCE_TOPIC) >= 10:
-                stop.set()
-            time.sleep(0.01)
+        bs.wait_for(lambda: stop.is_set()
+                    or sum(1 for p in publications if p[0] == bs.SOURCE_TOPIC) >= 10, 60.0)
+        stop.set()
 
     watcher = threading.Thread(target=watch)
     watcher.start()

@@ -1,9 +1,9 @@
 """Pipeline: two latest-wins stages (describe, then register); heap tuning (vrhcf_ros.memory)."""
 import os
 import threading
-import time
 
 import pytest
+from waiting import wait_for
 
 from vrhcf_ros import memory
 from vrhcf_ros.worker import Pipeline
@@ -29,9 +29,9 @@ def test_second_stage_runs_while_the_first_prepares_the_next_item():
     pipeline = Pipeline(finish, prepare=prepare, name='test')
     try:
         pipeline.submit(1)
-        assert _wait(lambda: 'finish 1 start' in order)
+        assert wait_for(lambda: 'finish 1 start' in order, 10.0)
         pipeline.submit(2)  # prepared while item 1 is still in the second stage
-        assert _wait(lambda: 'prepare 2' in order)
+        assert wait_for(lambda: 'prepare 2' in order, 10.0)
         assert 'finish 1 end' not in order and pipeline.busy
         finish_release.set()
         assert pipeline.wait_idle(10.0)
@@ -59,14 +59,14 @@ def test_latest_wins_in_each_stage_and_every_drop_is_reported():
     pipeline = Pipeline(finish, prepare=prepare, on_drop=dropped.append, name='test')
     try:
         pipeline.submit('a')
-        assert _wait(lambda: pipeline.last.busy)  # a is in the second stage
+        assert wait_for(lambda: pipeline.last.busy, 10.0)  # a is in the second stage
         pipeline.submit('b')
-        assert _wait(lambda: pipeline.first.busy)  # b is being prepared
+        assert wait_for(lambda: pipeline.first.busy, 10.0)  # b is being prepared
         pipeline.submit('c')
         pipeline.submit('d')  # replaces c in the first slot
         assert dropped == ['c']
         prepare_gate.set()  # b, then d, reach the second slot: d replaces b there
-        assert _wait(lambda: dropped == ['c', 'b'])
+        assert wait_for(lambda: dropped == ['c', 'b'], 10.0)
         assert pipeline.busy
         finish_gate.set()
         assert pipeline.wait_idle(10.0)
@@ -113,15 +113,6 @@ def test_one_stage_with_threads_and_two_stages_without():
         assert pipeline.stop(timeout_s=2.0)
     with pytest.raises(ValueError, match='one thread per stage'):
         Pipeline(lambda item: None, prepare=lambda item: item, threads=2)
-
-
-def _wait(predicate, timeout_s=10.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 def _rss_mb():

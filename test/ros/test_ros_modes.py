@@ -46,8 +46,9 @@ def test_on_demand_registers_latest_pair_only_when_asked(rng):
         assert peer.wait_for(lambda: under_test.node.diagnostics_values()[2]['pairs'] == 1, 10)
         stamps.append(publish_pair(peer, source_pub, target_pub, source, target))
         assert peer.wait_for(lambda: under_test.node.diagnostics_values()[2]['pairs'] == 2, 10)
-        time.sleep(0.5)
-        assert registrar.calls == 0 and not transforms  # nothing happens unasked
+        # Nothing happens unasked. An absence has no event to wait for: the pairs are counted,
+        # so give a registration they would wrongly start half a second to show.
+        assert not peer.wait_for(lambda: registrar.calls or transforms, 0.5)
 
         response = peer.call(Trigger, f'{NODE}/register')
         assert response.success, response.message
@@ -82,9 +83,12 @@ def test_service_answers_fast_while_registering(rng):
         assert under_test.node.worker.busy  # all calls were made during the registration
         assert statistics.median(round_trips) < 0.1, round_trips
         # Pairs arriving meanwhile replace each other in the single slot and are counted.
-        for _ in range(3):
+        pairs = under_test.node.diagnostics_values()[2]['pairs']
+        for count in range(1, 4):
             publish_pair(peer, source_pub, target_pub, source, target)
-            time.sleep(0.1)
+            assert peer.wait_for(
+                lambda count=count: under_test.node.diagnostics_values()[2]['pairs']
+                == pairs + count, 10.0)
         assert peer.wait_for(
             lambda: under_test.node.diagnostics_values()[2]['pairs_dropped_stale'] >= 2, 10.0)
 
@@ -189,10 +193,12 @@ def test_stale_input_counts_and_every_output_has_a_source_stamp(rng):
             stamps.add((stamp.sec, stamp.nanosec))
             source_pub.publish(cloud_msg(source, SOURCE_FRAME, stamp))
             target_pub.publish(cloud_msg(target, TARGET_FRAME, stamp))
-            time.sleep(0.05)
+            time.sleep(0.05)  # the input stream's period (20 Hz), faster than 0.3 s registrations
         assert peer.wait_for(lambda: not under_test.node.worker.busy
                              and not under_test.node.worker.has_pending, 15.0)
-        time.sleep(0.3)
+        # the last accepted pair's transform reaches the peer after the worker is idle
+        assert peer.wait_for(lambda: len(transforms) == under_test.node.diagnostics_values()[2][
+            'pairs_accepted'], 10.0)
         _, _, values = under_test.node.diagnostics_values()
         assert values['pairs'] == values['pairs_registered'] + values['pairs_dropped_stale']
         assert len(transforms) == values['pairs_accepted'] == values['pairs_registered']
@@ -244,7 +250,12 @@ def test_nothing_published_after_shutdown_begins(rng):
         assert peer.wait_for(lambda: len(diagnostics) >= 1, 5.0)
         under_test.node.begin_shutdown()
         seen = len(diagnostics)
-        time.sleep(3.0)  # the registration finishes meanwhile; the timer keeps firing
+        # the registration in flight finishes after shutdown began
+        assert peer.wait_for(lambda: registrar.calls == 1 and not under_test.node.worker.busy,
+                             15.0)
+        # An absence has no event to wait for: give the registration's output, and the
+        # diagnostics timer (1 s), which keeps firing, two seconds to show.
+        assert not peer.wait_for(lambda: transforms or len(diagnostics) > seen + 1, 2.0)
         assert registrar.calls == 1 and not under_test.node.worker.busy
         assert not transforms
         assert len(diagnostics) <= seen + 1  # at most one already in flight

@@ -164,7 +164,7 @@ def test_stream_status_warns_within_two_seconds_of_a_stream_stopping(rng):
         deadline = time.monotonic() + 3.0
         while time.monotonic() < deadline:  # 10 Hz for 3 s
             stamp = publish_pair(peer, source_pub, target_pub, source, target)
-            time.sleep(0.1)
+            time.sleep(0.1)  # the streams' period: what is tested is a stream stopping
         stopped_ns = stamp.sec * 10**9 + stamp.nanosec
 
         def stamped_after(offset_s):

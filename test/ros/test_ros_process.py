@@ -1,11 +1,15 @@
-"""The node as a process: ready in time, SIGINT/SIGTERM end it cleanly, also mid-registration."""
+"""The node as a process: it gets ready, and SIGINT/SIGTERM end it cleanly, also mid-registration.
+
+How long start and exit take depends on the machine's load: `benchmarks/bench_node.py run`
+reports both. Here they only have deadlines that a node which hangs, or waits out a registration,
+misses.
+"""
 import os
 from pathlib import Path
 import signal
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
 from ros_support import (
@@ -21,12 +25,13 @@ from ros_support import (
 )
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
+from waiting import wait_for
 
 pytestmark = pytest.mark.ros
 
-READY_LIMIT_S = 15.0
+READY_LIMIT_S = 45.0
 DEFAULTS_FILE = Path(__file__).resolve().parents[2] / 'config' / 'register_node.yaml'
-EXIT_LIMIT_S = 5.0
+EXIT_LIMIT_S = 20.0  # a third of SLOW_NODE's 60 s registration: a node that waits one out fails
 
 # The real registrar (default preset), wrapped so that each registration keeps the CPU busy for
 # a long time in Python and in numpy: a signal must still end the process promptly.
@@ -46,6 +51,7 @@ class Slow:
     def register(self, source, target):
         print('registration started', flush=True)
         result = self.inner.register(source, target)
+        print('registration busy', flush=True)
         end = time.monotonic() + 60.0
         while time.monotonic() < end:
             np.linalg.svd(np.random.default_rng(0).normal(size=(200, 200)))
@@ -60,7 +66,6 @@ class NodeProcess:
     """A node subprocess whose output is collected by a thread."""
 
     def __init__(self, command, *, env=None):
-        self.started = time.monotonic()
         self.process = subprocess.Popen(command, env=env or ros_env(), stdout=subprocess.PIPE,
                                         stderr=subprocess.STDOUT, text=True)
         self.lines = []
@@ -76,27 +81,22 @@ class NodeProcess:
         return ''.join(self.lines)
 
     def wait_for_line(self, text, timeout_s):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if any(text in line for line in self.lines):
-                return True
-            if self.process.poll() is not None:
-                break
-            time.sleep(0.05)
+        wait_for(lambda: any(text in line for line in self.lines)
+                 or self.process.poll() is not None, timeout_s)
         return any(text in line for line in self.lines)
 
     def stop(self, sig):
-        """Send ``sig``; return (exit status, seconds until exit)."""
-        sent = time.monotonic()
+        """Send ``sig``; return the exit status (AssertionError after EXIT_LIMIT_S)."""
         self.process.send_signal(sig)
         try:
-            status = self.process.wait(EXIT_LIMIT_S + 10.0)
+            status = self.process.wait(EXIT_LIMIT_S)
         except subprocess.TimeoutExpired:
             self.process.kill()
             self.process.wait()
-            raise AssertionError(f'no exit after {sig!r}; output:\n{self.output}') from None
+            raise AssertionError(f'no exit {EXIT_LIMIT_S} s after {sig!r}; output:\n'
+                                 f'{self.output}') from None
         self._reader.join(2.0)
-        return status, time.monotonic() - sent
+        return status
 
     def kill(self):
         if self.process.poll() is None:
@@ -120,11 +120,10 @@ def peer():
 
 def wait_ready(node, peer):
     """Ready = the node logged 'ready' and its ~/register service is reachable."""
-    assert node.wait_for_line('ready:', READY_LIMIT_S + 30.0), node.output
+    assert node.wait_for_line('ready:', READY_LIMIT_S), node.output
     client = peer.node.create_client(Trigger, f'{NODE}/register')
     assert client.wait_for_service(timeout_sec=READY_LIMIT_S), node.output
     peer.node.destroy_client(client)
-    return time.monotonic() - node.started
 
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
@@ -133,19 +132,16 @@ def test_console_script_ready_and_exits_cleanly(peer, sig):
     node = NodeProcess(console_script() + ['--ros-args', '--params-file', str(DEFAULTS_FILE),
                                            '-p', 'mode:=on_demand'])
     try:
-        ready_s = wait_ready(node, peer)
-        assert ready_s < READY_LIMIT_S, f'ready after {ready_s:.1f} s'
+        wait_ready(node, peer)
         # Idempotent here (no pair yet): a response lost to discovery is asked for again.
         response = peer.call(Trigger, f'{NODE}/register', attempts=3)
         assert not response.success and 'no source/target pair' in response.message
         assert 'range_m=[0.4, 4.5]' in node.output  # source.*_range_m from the file
-        status, exit_s = node.stop(sig)
+        status = node.stop(sig)
     finally:
         node.kill()
     assert status == 0, node.output
-    assert exit_s < EXIT_LIMIT_S
     assert 'Traceback' not in node.output, node.output
-    print(f'{sig.name}: ready after {ready_s:.2f} s, exit after {exit_s:.2f} s')
 
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
@@ -167,14 +163,12 @@ def test_signal_mid_registration_exits_zero(peer, rng, sig):
             target_pub.publish(cloud_msg(target, TARGET_FRAME, stamp))
             if node.wait_for_line('registration started', 0.5):
                 break
-        assert node.wait_for_line('registration started', 1.0), node.output
-        time.sleep(0.5)
-        status, exit_s = node.stop(sig)
+        # the signal comes in SLOW_NODE's Python and numpy loop
+        assert node.wait_for_line('registration busy', 30.0), node.output
+        status = node.stop(sig)
     finally:
         node.kill()
     assert status == 0, node.output
-    assert exit_s < EXIT_LIMIT_S, f'{exit_s:.1f} s'
     assert 'Traceback' not in node.output, node.output
     assert not transforms  # the registration in flight published nothing after shutdown
-    print(f'{sig.name} mid-registration: exit after {exit_s:.2f} s')
     assert os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'

@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from waiting import wait_for
 import yaml
 
 from vrhcf_core.calibration import (
@@ -103,10 +104,7 @@ def test_worker_stop_is_bounded_while_busy():
     assert time.monotonic() - started < 2.0
     assert worker.submit('late') is False
     gate.release.set()
-    deadline = time.monotonic() + 5.0
-    while worker.alive and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert not worker.alive
+    assert wait_for(lambda: not worker.alive, 5.0)
     assert gate.seen == ['long']  # the pending item was dropped on stop
 
 

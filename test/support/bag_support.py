@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from waiting import wait_for  # noqa: F401 - the tests' bs.wait_for
 
 from msg_adapters import NS_PER_S, RosbagsMessages, offered_qos, xyz_columns
 from vrhcf_core.eval.bag_dataset import header_from_cdr, open_bag, typestore
@@ -235,15 +236,6 @@ def bag_payloads(path: Path, topics: Sequence[str] | None = None) -> dict[str, l
         for connection, _, data in reader.messages(connections=connections):
             out.setdefault(connection.topic, []).append(bytes(data))
     return out
-
-
-def wait_for(predicate, timeout_s: float, interval_s: float = 0.05) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(interval_s)
-    return bool(predicate())
 
 
 def rotation_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:

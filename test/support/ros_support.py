@@ -26,6 +26,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import PointCloud2
+from waiting import wait_for
 
 from msg_adapters import xyz_to_pointcloud2
 from vrhcf_core.config import AcceptanceConfig
@@ -370,12 +371,7 @@ class Peer:
 
     def wait_for(self, predicate: Callable[[], bool], timeout_s: float,
                  interval_s: float = 0.02) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            time.sleep(interval_s)
-        return predicate()
+        return wait_for(predicate, timeout_s, interval_s)
 
     def wait_for_subscribers(self, publisher, count: int = 1, timeout_s: float = 15.0) -> bool:
         return self.wait_for(lambda: publisher.get_subscription_count() >= count, timeout_s)
