@@ -212,7 +212,7 @@ def stages(args) -> int:
         'per_side_s': {side: statistics.median(v) for side, v in sides.items()},
         'pair_s': statistics.median(pair_s), 'peak_rss_mb': peak_mb,
         'keypoints': [len(result.source_keypoints), len(result.target_keypoints)],
-        'rre_deg': re_deg, 'rte_m': te_m,
+        're_deg': re_deg, 'te_m': te_m,
         'random_weights': bool(args.random_weights and weights != args.weights),
     }
     print(f'{args.preset}: {len(source)}/{len(target)} points, keypoints '

@@ -209,20 +209,20 @@ def test_summarize_and_pair_record():
     target = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
     rec_good = pair_record(good, T_gt, source_pts=source, target_pts=target)
     assert rec_good['success'] is True
-    assert rec_good['rre_deg'] == pytest.approx(2.0)
-    assert rec_good['rte_m'] == pytest.approx(0.1)
+    assert rec_good['re_deg'] == pytest.approx(2.0)
+    assert rec_good['te_m'] == pytest.approx(0.1)
     assert rec_good['inlier_ratio'] == 0.5
     rec_bad = pair_record(bad, T_gt, source_pts=source[:1], target_pts=target[2:3])
     assert rec_bad['success'] is False and rec_bad['inlier_ratio'] == 0.0
-    records = [rec_good, rec_bad, {'rre_deg': 4.0, 'rte_m': 0.2, 'inlier_ratio': 0.04}]
+    records = [rec_good, rec_bad, {'re_deg': 4.0, 'te_m': 0.2, 'inlier_ratio': 0.04}]
     summary = summarize(records)
     assert summary['num_pairs'] == 3 and summary['num_success'] == 2
     assert summary['registration_recall'] == pytest.approx(2 / 3)
-    assert summary['rre_deg_mean'] == pytest.approx(3.0)
-    assert summary['rre_deg_median'] == pytest.approx(3.0)
-    assert summary['rte_m_mean'] == pytest.approx(0.15)
+    assert summary['re_deg_mean'] == pytest.approx(3.0)
+    assert summary['re_deg_median'] == pytest.approx(3.0)
+    assert summary['te_m_mean'] == pytest.approx(0.15)
     assert summary['inlier_ratio_mean'] == pytest.approx(0.54 / 3)
     assert summary['feature_match_recall'] == pytest.approx(1 / 3)
     empty = summarize([])
     assert empty['num_pairs'] == 0 and empty['registration_recall'] == 0.0
-    assert math.isnan(empty['rre_deg_mean']) and math.isnan(empty['feature_match_recall'])
+    assert math.isnan(empty['re_deg_mean']) and math.isnan(empty['feature_match_recall'])

@@ -118,11 +118,7 @@ def _read_overrides(path: str) -> dict:
 
 
 def _register(args) -> int:
-    from vrhcf_core.eval.metrics import (
-        registration_success,
-        rotation_error_deg,
-        translation_error_m,
-    )
+    from vrhcf_core.eval.metrics import RESULT_JSON_NAMES, pair_record
     from vrhcf_core.io import read_matrix, read_point_cloud
     from vrhcf_core.kernels import machine_summary
     from vrhcf_core.preprocess import sanitize_points
@@ -145,10 +141,8 @@ def _register(args) -> int:
     report['config'] = registrar.config.to_dict()  # what produced this result
     report['machine'] = machine_summary()  # the CPU the timings come from
     if T_gt is not None:
-        T = result.transformation
-        report['rre_deg'] = float(rotation_error_deg(T[:3, :3], T_gt[:3, :3]))
-        report['rte_m'] = float(translation_error_m(T[:3, 3], T_gt[:3, 3]))
-        report['success'] = bool(registration_success(T, T_gt))
+        record = pair_record(result.transformation, T_gt)
+        report.update({RESULT_JSON_NAMES.get(key, key): value for key, value in record.items()})
     timings = ', '.join(f'{k} {v * 1000:.0f} ms' for k, v in result.timings.items())
     print(f'timings: {timings}', file=sys.stderr)
     if not result.converged:

@@ -33,7 +33,7 @@ import time
 import numpy as np
 
 from vrhcf_core.config import FilterConfig, PoseConfig, RegistrationConfig
-from vrhcf_core.eval.metrics import inlier_ratio, registration_errors
+from vrhcf_core.eval.metrics import inlier_ratio, pair_record
 from vrhcf_core.filtering import filter_from_config, hierarchical_layers
 from vrhcf_core.kernels import machine_record, machine_summary
 from vrhcf_core.pose import ransac_pose, weighted_svd
@@ -47,7 +47,6 @@ LOGGER = logging.getLogger(__name__)
 LAYERS = tuple(range(1, 16))
 SYNTHETIC_SETTINGS = ((2000, 0.90), (2000, 0.95), (5000, 0.95))  # (C, outlier fraction)
 SWEEP_SUITE_SEED = 31_337  # simulated pairs of the sweep; not the standard bench suite's seed
-RR_MAX_RE_DEG, RR_MAX_TE_M = 15.0, 0.3
 
 
 def outlier_correspondences(rng: np.random.Generator, count: int = 2000,
@@ -138,9 +137,7 @@ def pair_cases(pairs: Sequence, config: RegistrationConfig, *,
 def _errors(T: np.ndarray | None, T_gt: np.ndarray) -> dict:
     if T is None:  # no pose: fewer than 3 correspondences or degenerate
         return {'re_deg': None, 'te_m': None, 'success': False}
-    re_deg, te_m = registration_errors(T, T_gt)
-    return {'re_deg': float(re_deg), 'te_m': float(te_m),
-            'success': bool(re_deg <= RR_MAX_RE_DEG and te_m <= RR_MAX_TE_M)}
+    return pair_record(T, T_gt)  # re_deg, te_m, success (RE <= 15 deg and TE <= 0.3 m)
 
 
 def _svd(source, target, weights=None) -> np.ndarray | None:

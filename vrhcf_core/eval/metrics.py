@@ -13,7 +13,10 @@
   information matrix shipped in ``gt.info`` (``rmse_from_information``), which the VRHCF,
   Predator and GeoTransformer 3DMatch scripts use with ``rmse^2 <= 0.2^2``.
 
-All transforms are (4, 4) ``T_target_source``; all errors are plain Python floats.
+All transforms are (4, 4) ``T_target_source``; all errors are plain Python floats. Records name
+them ``re_deg`` and ``te_m`` (as `evaluation.PairRecord`, the regression scorer and the layer
+sweep); only `vrhcf register`'s result.json says ``rre_deg`` and ``rte_m``, its public names
+(`RESULT_JSON_NAMES`).
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ from vrhcf_core.transforms import rotation_angle_deg
 __all__ = [
     'feature_match_recall',
     'inlier_ratio',
+    'RESULT_JSON_NAMES',
     'pair_record',
     'registration_errors',
     'registration_success',
@@ -43,6 +47,8 @@ RR_MAX_TRANSLATION_M = 0.3
 IR_THRESHOLD_M = 0.1
 FMR_TAU = 0.05
 RMSE_MAX_M = 0.2
+# a record's names -> result.json's (`vrhcf register --gt`; docs/cli.md, a public contract)
+RESULT_JSON_NAMES = {'re_deg': 'rre_deg', 'te_m': 'rte_m'}
 
 
 def _rotation_part(R: np.ndarray, name: str) -> np.ndarray:
@@ -196,13 +202,13 @@ def pair_record(
     max_rotation_deg: float = RR_MAX_ROTATION_DEG,
     max_translation_m: float = RR_MAX_TRANSLATION_M,
 ) -> dict[str, Any]:
-    """One evaluation record for ``summarize``: ``rre_deg``, ``rte_m``, ``success`` and, when
+    """One evaluation record for ``summarize``: ``re_deg``, ``te_m``, ``success`` and, when
     the final correspondences ``source_pts`` / ``target_pts`` (C, 3) are given, ``inlier_ratio``.
     """
     re_deg, te_m = registration_errors(T_est, T_gt)
     record: dict[str, Any] = {
-        'rre_deg': re_deg,
-        'rte_m': te_m,
+        're_deg': re_deg,
+        'te_m': te_m,
         'success': bool(re_deg <= max_rotation_deg and te_m <= max_translation_m),
     }
     if source_pts is not None and target_pts is not None:
@@ -234,11 +240,12 @@ def summarize(
 ) -> dict[str, float | int]:
     """Aggregate per-pair records the way the paper reports them.
 
-    Each record is a mapping (or an object with attributes) with ``rre_deg`` and ``rte_m``, and
-    optionally ``success`` (else computed from the thresholds) and ``inlier_ratio``. Returns
-    ``num_pairs``, ``num_success``, ``registration_recall``, mean/median ``rre_deg`` and
-    ``rte_m`` over successful pairs (NaN when none), ``inlier_ratio_mean`` and
-    ``feature_match_recall`` over the records that carry an IR (NaN when none).
+    Each record is a mapping (or an object with attributes, as `evaluation.PairRecord`) with
+    ``re_deg`` and ``te_m``, and optionally ``success`` (else computed from the thresholds) and
+    ``inlier_ratio``. Returns ``num_pairs``, ``num_success``, ``registration_recall``,
+    mean/median ``re_deg`` and ``te_m`` over successful pairs (NaN when none),
+    ``inlier_ratio_mean`` and ``feature_match_recall`` over the records that carry an IR (NaN
+    when none).
     """
     records = list(records)
     successes: list[bool] = []
@@ -246,8 +253,8 @@ def summarize(
     te_ok: list[float] = []
     ratios: list[float] = []
     for record in records:
-        re_deg = float(_field(record, 'rre_deg'))
-        te_m = float(_field(record, 'rte_m'))
+        re_deg = float(_field(record, 're_deg'))
+        te_m = float(_field(record, 'te_m'))
         success = _field(record, 'success')
         if success is None:
             success = re_deg <= max_rotation_deg and te_m <= max_translation_m
@@ -263,10 +270,10 @@ def summarize(
         'num_pairs': num_pairs,
         'num_success': int(sum(successes)),
         'registration_recall': float(np.mean(successes)) if num_pairs else 0.0,
-        'rre_deg_mean': _mean(re_ok),
-        'rre_deg_median': _median(re_ok),
-        'rte_m_mean': _mean(te_ok),
-        'rte_m_median': _median(te_ok),
+        're_deg_mean': _mean(re_ok),
+        're_deg_median': _median(re_ok),
+        'te_m_mean': _mean(te_ok),
+        'te_m_median': _median(te_ok),
         'inlier_ratio_mean': _mean(ratios),
         'feature_match_recall': feature_match_recall(ratios, tau=tau) if ratios else float('nan'),
     }
