@@ -73,6 +73,10 @@
     # both frames are set, else $ROS_HOME/vrhcf/[<namespace>/]<node name>.yaml): a commit writes
     # it and the URDF joint beside it, the node restores it at start.
     calibration_file: ""
+    # A rig standing still: accumulate this many pairs per sensor (voxel means on the grid
+    # below) into one registration (calibrate mode); 1 = every pair on its own.
+    calibrate_sweeps: 1
+    calibrate_sweep_voxel_m: 0.05
     calibration:
       # calibrate mode proposes; ~/commit_calibration (or auto_commit: the first converged
       # estimate of a run) puts it on /tf_static once and writes the files.

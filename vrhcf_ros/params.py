@@ -264,6 +264,13 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('target.min_rate_hz', 0.0,
               'Diagnostics warn when the target stream is slower than this; 0 = not checked.',
               min_value=0.0, max_value=10000.0),
+    ParamSpec('calibrate_sweeps', 1,
+              'Calibrate mode: pairs of the static scene accumulated per sensor (voxel means, '
+              'vrhcf_ros.sweeps) before each registration; each accumulated registration is one '
+              'sample of the average. 1 = every pair on its own.', min_value=1, max_value=1000),
+    ParamSpec('calibrate_sweep_voxel_m', 0.05,
+              'Calibrate mode: the accumulation grid of calibrate_sweeps (m): returns within one '
+              'voxel are averaged.', min_value=1e-4, max_value=10.0),
     ParamSpec('calibration.min_samples', 10,
               'Accepted estimates needed before the calibration can converge.', min_value=1,
               max_value=100_000),

@@ -86,6 +86,7 @@ from vrhcf_ros.status import (
     stream_status,
     tf_status,
 )
+from vrhcf_ros.sweeps import SweepPairs
 from vrhcf_ros.tf_tree import Tf2Tree, TfOutput, TfSink, TfTree
 from vrhcf_ros.throttle import Throttle
 from vrhcf_ros.worker import Pipeline, Replies
@@ -147,6 +148,8 @@ class _RegisterCore:
         self._pairer: ApproximateTimePairer[Cloud] = ApproximateTimePairer(
             sync_slop_s=self._values['sync_slop'],
             queue_size=self._values['pair_queue_size'], reuse=self._values['pair_reuse'])
+        self._sweeps = SweepPairs(sweeps=self._values['calibrate_sweeps'],
+                                  voxel_size_m=self._values['calibrate_sweep_voxel_m'])
 
         if self._values['torch_threads'] > 0:
             import torch  # heavy and optional until asked for
@@ -304,6 +307,8 @@ class _RegisterCore:
         self._pairer.sync_slop_s = changed['sync_slop']
         self._throttle.period_s = changed['warn_period_s']
         self._calibration.configure(**node_params.calibrator_kwargs(changed))
+        self._sweeps.configure(sweeps=changed['calibrate_sweeps'],
+                               voxel_size_m=changed['calibrate_sweep_voxel_m'])
         if any(p.name in node_params.ACCEPTANCE_FIELDS for p in parameters):
             self._config = node_params.registration_config(changed, self._config)
             self._registrar.set_acceptance(self._config.acceptance)  # the one gate
@@ -311,6 +316,7 @@ class _RegisterCore:
             self._lifecycle.guess_changed()  # the next pair takes the new guess
         if changed['mode'] != previous_mode and changed['mode'] == 'calibrate':
             self._lifecycle.reset(drop_prior=False)  # a new calibration run starts from scratch
+            self._sweeps.reset()
         if changed['mode'] != previous_mode:
             self.get_logger().info(f'mode: {previous_mode} -> {changed["mode"]}')
 
@@ -363,7 +369,11 @@ class _RegisterCore:
             self._stats.pairs += 1
         self._latest_pair = pair
         self._hardware_id = f'{pair.source.frame_id}+{pair.target.frame_id}'  # the sensor pair
-        if self._values['mode'] in ('continuous', 'calibrate'):
+        if self._values['mode'] == 'calibrate':
+            accumulated = self._sweeps.add(pair)  # the pair itself with calibrate_sweeps = 1
+            if accumulated is not None:
+                self._worker.submit(Job(accumulated))
+        elif self._values['mode'] == 'continuous':
             self._worker.submit(Job(pair))
 
     # ------------------------------------------------------------------ services
