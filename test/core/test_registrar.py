@@ -343,7 +343,7 @@ class _SlowExtractor:
 
         with self._lock:
             self.threads.add(threading.current_thread().name)
-        time.sleep(0.01)
+        time.sleep(0.01)  # stands for a batch: long enough for the two threads to overlap
         if self.fail_on is not None and grids[rows.start, 0] == self.fail_on:
             raise RuntimeError('batch failed')
         return grids[rows].sum(axis=1, keepdims=True)
@@ -361,7 +361,7 @@ class _GridsRegistrar:
     def _describe_side(self, points, side, network):
         import time
 
-        time.sleep(self.geometry_s[side])
+        time.sleep(self.geometry_s[side])  # stands for the side's geometric stages
         if isinstance(points, Exception):
             raise points
         return network(points)

@@ -405,7 +405,7 @@ def test_colcon_installed_register_node_starts(installs, tmp_path):
         deadline = time.monotonic() + NODE_READY_LIMIT_S
         while not any('ready:' in line for line in lines) and node.poll() is None:
             assert time.monotonic() < deadline, ''.join(lines)
-            time.sleep(0.1)
+            time.sleep(0.1)  # polling for the ready line, with a deadline
         node.send_signal(signal.SIGINT)
         status = node.wait(30)
         reader.join(5)

@@ -167,7 +167,7 @@ class SlowPairRegistrar(DescribingRegistrar):
         started = time.monotonic()
         with self._count_lock:
             self.pairs_started += 1
-        time.sleep(self.pair_delay_s)
+        time.sleep(self.pair_delay_s)  # stands for the pair half's duration
         result = super().register_features(source, target)
         with self._count_lock:
             self.spans.append((threading.current_thread().name, started, time.monotonic()))

@@ -116,7 +116,7 @@ class KabschRegistrar:
         from vrhcf_core.pose import weighted_svd
         from vrhcf_core.registrar import RegistrationResult
 
-        time.sleep(self.delay_s)
+        time.sleep(self.delay_s)  # stands for a registration's duration
         count = min(len(source), len(target), 100)
         if len(source) == len(target):
             T = weighted_svd(np.asarray(source, np.float64), np.asarray(target, np.float64))

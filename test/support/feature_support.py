@@ -41,7 +41,7 @@ class DescribingRegistrar(GroundTruthRegistrar):
             self.described.append((side, tuple(np.asarray(points)[0].tolist())))
             self.threads.append((side, threading.current_thread().name))
         if self.describe_delay_s:
-            time.sleep(self.describe_delay_s)
+            time.sleep(self.describe_delay_s)  # stands for describing a cloud
         xyz = np.asarray(points, dtype=np.float32)
         return CloudFeatures(side, xyz, xyz[:self.num_correspondences],
                              np.ones((min(len(xyz), self.num_correspondences), 4), np.float32),

@@ -221,7 +221,7 @@ class GroundTruthRegistrar:
         self.calls += 1
         self.started.set()
         if self.delay_s:
-            time.sleep(self.delay_s)
+            time.sleep(self.delay_s)  # stands for a registration's duration
         T = self.T if self.noise is None else self.T @ self.noise()
         count = self.num_correspondences
         source_kp = np.asarray(source[:count], dtype=np.float32)  # (C, 3)
