@@ -19,6 +19,8 @@ its figures.
 `run`: streams the clouds into a `register_node` subprocess and reports
 
 - latency from the source cloud's stamp to the transform's arrival here (p50 / p95 / max);
+- how promptly the node answers a service while it registers: round trips of its read-only
+  ~/get_parameters, one call every 0.5 s while the clouds stream (p50 / p95 / max);
 - the node's counters from /diagnostics: pairs, registered, dropped as stale (and their share of
   the pairs), quality rejects, the per-message feature cache (hit rate = pairs' clouds found
   described / all clouds the pairs needed);
@@ -137,6 +139,27 @@ class Probe:
     def wait_for_subscribers(self, publisher, timeout_s: float = 15.0) -> bool:
         return wait_until(lambda: publisher.get_subscription_count() >= 1, timeout_s)
 
+    def round_trips(self, service: str, stop: threading.Event, period_s: float) -> dict:
+        """Seconds from call to answer of the node's read-only GetParameters ``service``, one
+        call every ``period_s`` until ``stop``: how promptly the node's executor answers while
+        it registers ('answered'; 'unanswered': no answer within 5 s)."""
+        from rcl_interfaces.srv import GetParameters
+
+        client = self.node.create_client(GetParameters, service)
+        trips: dict = {'answered': [], 'unanswered': 0}
+        if not client.wait_for_service(timeout_sec=10.0):
+            return trips
+        while not stop.wait(period_s):
+            done = threading.Event()
+            started = time.perf_counter()
+            future = client.call_async(GetParameters.Request(names=['preset']))
+            future.add_done_callback(lambda _, done=done: done.set())
+            if done.wait(5.0):
+                trips['answered'].append(time.perf_counter() - started)
+            else:
+                trips['unanswered'] += 1
+        return trips
+
     def close(self) -> None:
         import rclpy
 
@@ -233,6 +256,10 @@ def run(args) -> int:
     start = time.monotonic()
     next_rss = start
     rss, anon = [], []  # (s, MiB): resident, and resident less file-backed pages
+    stop_calls, calls = threading.Event(), {}
+    caller = threading.Thread(target=lambda: calls.update(probe.round_trips(
+        '/vrhcf_register/get_parameters', stop_calls, 0.5)), daemon=True)
+    caller.start()
     while time.monotonic() - start < args.duration:
         memory = proc.memory_info()
         rss.append((time.monotonic() - start, memory.rss / 2**20))
@@ -241,6 +268,8 @@ def run(args) -> int:
         time.sleep(max(0.0, next_rss - time.monotonic()))
     cpu_after, own_after = proc.cpu_times(), sensor_proc.cpu_times()
     streamed_s = time.monotonic() - start
+    stop_calls.set()
+    caller.join(10.0)
     # The input streams as the node saw them while clouds came (its 5 s windows are empty later).
     streaming_status = diags[-1][1].status[1:] if diags else []
     sent, published_until = channel.get(timeout=60)
@@ -288,6 +317,12 @@ def run(args) -> int:
               f"{_number(values, 'last_latency_s'):.3f} s")
     else:
         print('latency stamp->transform: no transform received')
+    trips = np.array(calls.get('answered', []))
+    if len(trips):
+        print(f'parameter service round trips while streaming (every 0.5 s): n={len(trips)} '
+              f'p50 {1000 * np.percentile(trips, 50):.1f} ms, p95 '
+              f'{1000 * np.percentile(trips, 95):.1f} ms, max {1000 * trips.max():.1f} ms; '
+              f"unanswered in 5 s {calls.get('unanswered', 0)}")
     summary = rss_summary(rss)
     print(f"rss MiB: before input {rss_before:.0f}, 8 s after it {rss_after:.0f}; while it "
           f"streamed: min {summary['min']:.0f}, max "
