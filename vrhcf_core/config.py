@@ -488,4 +488,10 @@ PRESETS: dict[str, RegistrationConfig] = {
     # 0.6 m apart, 0.5 m inlier threshold; at most 2000 keypoints: on the real_lidar scans made
     # pairs of themselves (30) RR and accepted results were those of 3000 in 0.6x the time.
     'outdoor': scaled(_FAST, 5.0, name='outdoor').with_stage(keypoints={'num_keypoints': 2000}),
+    # `fast` with a network a third of the cost on a CPU without bf16 / AMX units: 3D channels
+    # 1-4-8-16, 2D 16-16, trained by distillation from `fast`'s weights on `fast`'s data
+    # (`vrhcf train --preset lite --distill-from vrhcf_core/weights/fast.safetensors`,
+    # MODEL_CARD.md); its own weights and confidence model
+    'lite': replace(_FAST, name='lite',
+                    network=replace(_FAST.network, channels_3d=(4, 8, 16), channels_2d=(16, 16))),
 }

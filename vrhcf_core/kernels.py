@@ -148,6 +148,26 @@ def machine_record() -> dict:
     return {'cpu': cpu_info(), 'kernels': [asdict(choice) for choice in choices()]}
 
 
+def source_commit() -> str:
+    """The git commit of the vrhcf source that runs ('+dirty' when its tracked files differ
+    from it), or 'unknown' outside a git checkout (an installed copy): for reports that say
+    which code made them."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    if not (root / '.git').exists():  # an installed copy, even one inside a checkout's .venv
+        return 'unknown'
+    try:
+        head = subprocess.run(['git', '-C', str(root), 'rev-parse', 'HEAD'], check=True,
+                              capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(['git', '-C', str(root), 'status', '--porcelain',
+                                '--untracked-files=no'], check=True, capture_output=True,
+                               text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return 'unknown'
+    return head + ('+dirty' if dirty else '')
+
+
 def choices() -> list[KernelChoice]:
     """Every kernel choice made in this process so far."""
     with _LOCK:

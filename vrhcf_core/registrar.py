@@ -152,16 +152,19 @@ def _load_model(config: RegistrationConfig, weights: str | Path | None, device: 
 
 
 def _load_confidence(config: RegistrationConfig) -> ConfidenceModel | None:
-    """The configured confidence model, else the preset's shipped one, else fast's; None when
-    there is none (every result is then rejected: nothing is trusted uncalibrated)."""
+    """The configured confidence model, else the one shipped for the weights' preset (a
+    preset made with `config.scaled` keeps its weights' model: its evidence is relative to its
+    scaled thresholds); None when there is none: the preset refuses to judge and every result
+    is rejected, since a model calibrated on other weights' evidence would not be calibrated."""
     if config.acceptance.confidence_model:
         return load_confidence_model(config.acceptance.confidence_model)
-    for preset in (config.weights_preset or config.name, 'fast'):
-        path = confidence_model_path(preset)
-        if path.is_file():
-            return load_confidence_model(path)
-    LOGGER.warning('no confidence model for preset %r (nor fast); results will not converge '
-                   'until one is fitted with `vrhcf fit-confidence`', config.name)
+    preset = config.weights_preset or config.name
+    path = confidence_model_path(preset)
+    if path.is_file():
+        return load_confidence_model(path)
+    LOGGER.warning('no confidence model for preset %r (%s is not shipped): every result is '
+                   'rejected until one is fitted with `vrhcf fit-confidence --preset %s` or '
+                   'given as acceptance.confidence_model', config.name, path.name, config.name)
     return None
 
 

@@ -104,6 +104,8 @@ def test_cli_runs_the_ablations_with_the_given_seeds(monkeypatch):
     assert main(['bench', '--ablations', '--seeds', '3', '4', '5', '--pairs', '2']) == 0
     assert calls[0]['seeds'] == [3, 4, 5] and calls[0]['pairs_per_category'] == 2
     assert calls[0]['output'] == 'bench/ablations.json'
+    # the report carries the command that reproduces it
+    assert calls[0]['command'] == 'vrhcf bench --ablations --seeds 3 4 5 --pairs 2'
 
 
 @pytest.mark.slow
@@ -113,8 +115,12 @@ def test_tiny_ablation_run_compares_rows_on_identical_pairs(tmp_path):
     out, md = tmp_path / 'ablations.json', tmp_path / 'ablations.md'
     report = run_ablations(pairs_per_category=1, seeds=(0, 1), device='cpu', base=base,
                            scenarios=('kinect-sfm',), difficulties=('easy',), progress=False,
-                           output=str(out), markdown=str(md))
-    assert json.loads(out.read_text())['seeds'] == [0, 1]
+                           output=str(out), markdown=str(md), command='vrhcf bench --x')
+    saved = json.loads(out.read_text())
+    assert saved['seeds'] == [0, 1] and saved['command'] == 'vrhcf bench --x'
+    from vrhcf_core.kernels import source_commit
+
+    assert saved['commit'] == source_commit() and f'Commit: {saved["commit"]}' in md.read_text()
     labels = [row['label'] for row in report['rows']]
     assert labels[0] == 'full' and len(labels) == 6
     assert set(report['aggregate']) == set(labels)

@@ -2,6 +2,7 @@
 overrides, and the three kernels that use it (SC2's int8 product, the network's bf16 and its
 fused conv + ReLU)."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -202,3 +203,24 @@ def test_fused_relu_follows_its_probe_and_matches_the_separate_ops(monkeypatch):
         assert on == (expected and inference._pointwise_conv() is not None)
         with torch.inference_mode():
             np.testing.assert_allclose(twin(grids).numpy(), reference.numpy(), atol=1e-5)
+
+
+def test_source_commit_names_this_checkout_or_says_unknown(tmp_path, monkeypatch):
+    import subprocess
+
+    from vrhcf_core import kernels
+
+    commit = kernels.source_commit()
+    root = Path(kernels.__file__).resolve().parents[1]
+    if (root / '.git').exists():
+        head = subprocess.run(['git', '-C', str(root), 'rev-parse', 'HEAD'],
+                              capture_output=True, text=True, check=True).stdout.strip()
+        assert commit.split('+')[0] == head and commit in (head, head + '+dirty')
+    else:
+        assert commit == 'unknown'
+    # an installed copy (no .git beside the package) does not borrow an enclosing checkout's
+    fake = tmp_path / 'site-packages' / 'vrhcf_core' / 'kernels.py'
+    fake.parent.mkdir(parents=True)
+    fake.write_text('')
+    monkeypatch.setattr(kernels, '__file__', str(fake))
+    assert kernels.source_commit() == 'unknown'

@@ -155,6 +155,34 @@ def test_network_preset_runs_with_explicit_weights(tmp_path):
     assert result.confidence == pytest.approx(1.0 / (1.0 + math.exp(-z)), rel=1e-9, abs=1e-12)
 
 
+def test_each_preset_judges_with_its_own_confidence_model_or_refuses(tmp_path, caplog):
+    """fast, outdoor (scaled from fast, its weights) and handcrafted read their weights'
+    shipped model; paper has none shipped: it refuses to judge (every result rejected, the
+    reason named) rather than borrow fast's, calibrated on other evidence."""
+    import torch
+
+    from vrhcf_core.network import network_for
+    from vrhcf_core.scoring import load_confidence_model
+    from vrhcf_core.weights import save_weights
+
+    for name, own in (('fast', 'fast'), ('outdoor', 'fast'), ('handcrafted', 'handcrafted')):
+        model = Registrar(RegistrationConfig.preset(name)).confidence_model
+        shipped = load_confidence_model(confidence_model_path(own))
+        assert model is not None and model.coef == shipped.coef, name
+    paper = RegistrationConfig.preset('paper')
+    assert not confidence_model_path('paper').exists()
+    torch.manual_seed(0)
+    path = tmp_path / 'paper.safetensors'
+    save_weights(network_for(paper), path, metadata={'note': 'random init'})
+    with caplog.at_level('WARNING', logger='vrhcf_core.registrar'):
+        registrar = Registrar(paper, device='cpu', weights=path)
+    assert registrar.confidence_model is None
+    assert "no confidence model for preset 'paper'" in caplog.text
+    given = Registrar(paper.with_stage(acceptance={
+        'confidence_model': str(confidence_model_path('fast'))}), device='cpu', weights=path)
+    assert given.confidence_model is not None
+
+
 def test_verdict_is_the_configured_acceptance_and_set_acceptance_swaps_it():
     rng = np.random.default_rng(7)
     source = kinect_office()

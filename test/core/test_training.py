@@ -6,7 +6,11 @@ import pytest
 
 from vrhcf_core.config import RegistrationConfig
 from vrhcf_core.training.loop import TrainOptions, train
-from vrhcf_core.training.loss import evaluate_patch_matching, hardest_contrastive_loss
+from vrhcf_core.training.loss import (
+    distillation_loss,
+    evaluate_patch_matching,
+    hardest_contrastive_loss,
+)
 from vrhcf_core.training.mining import MinedPatches, mine_pair
 from vrhcf_core.transforms import apply_transform, random_transform
 
@@ -79,6 +83,61 @@ def test_resume_continues_from_the_saved_epoch(tiny_data, tmp_path):
                            resume=tmp_path / 'a.safetensors', progress=False)
     summary = train(resumed, data=tiny_data)
     assert [row['epoch'] for row in summary['history']] == [2]
+
+
+def test_distillation_loss_is_zero_only_for_the_teachers_descriptors():
+    import torch
+
+    rng = torch.Generator().manual_seed(0)
+    teacher = torch.nn.functional.normalize(torch.randn(16, 8, generator=rng), dim=1)
+    assert float(distillation_loss(teacher.clone(), teacher)) == pytest.approx(0.0, abs=1e-6)
+    # the same descriptors for other patches: pointwise far, similarities the same
+    shuffled = distillation_loss(teacher.roll(1, dims=0), teacher)
+    # a rotation of the descriptor space keeps every similarity: only the pointwise term is left
+    Q, _ = torch.linalg.qr(torch.randn(8, 8, generator=rng))
+    rotated = teacher @ Q
+    assert float(shuffled) > 0.5 and float(distillation_loss(rotated, teacher)) > 0.5
+    relational = (rotated @ rotated.T - teacher @ teacher.T).pow(2).mean()
+    assert float(relational) == pytest.approx(0.0, abs=1e-5)
+
+
+def test_distillation_pulls_the_student_towards_the_teacher(tiny_data, tmp_path):
+    """`lite` trained with and without the fast teacher: with it, its descriptors of the
+    validation patches end closer to the teacher's, and the weights record their teacher."""
+    import torch
+
+    from vrhcf_core.network import network_for
+    from vrhcf_core.training.loss import describe_grids
+    from vrhcf_core.weights import load_weights, shipped_weights_path
+
+    torch.set_num_threads(1)
+    teacher = network_for(RegistrationConfig.preset('fast'))
+    load_weights(teacher, shipped_weights_path('fast'))
+    val = tiny_data[1].source
+    taught = describe_grids(teacher.eval(), val, device='cpu')
+    gaps = {}
+    for name, distill in (('plain', None), ('distilled', shipped_weights_path('fast'))):
+        out = tmp_path / f'{name}.safetensors'
+        train(TrainOptions(preset='lite', epochs=2, batch_size=32, lr=3e-3, seed=0,
+                           device='cpu', output=out, max_steps_per_epoch=12, progress=False,
+                           distill_from=distill, distill_weight=4.0), data=tiny_data)
+        student = network_for(RegistrationConfig.preset('lite'))
+        meta = load_weights(student, out)
+        gaps[name] = float(np.mean(np.sum((describe_grids(student.eval(), val, device='cpu')
+                                          - taught) ** 2, axis=1)))
+        assert meta['distilled_from'] == ('fast.safetensors' if distill else '')
+    assert gaps['distilled'] < 0.5 * gaps['plain'], gaps
+
+
+def test_distillation_refuses_a_teacher_on_other_grids(tiny_data, tmp_path):
+    from vrhcf_core.weights import shipped_weights_path
+
+    opts = TrainOptions(preset='lite', epochs=1, batch_size=32, device='cpu',
+                        output=tmp_path / 'w.safetensors', max_steps_per_epoch=1,
+                        progress=False, distill_from=shipped_weights_path('fast'),
+                        teacher_preset='paper')
+    with pytest.raises(ValueError, match='other grids'):
+        train(opts, data=tiny_data)
 
 
 def test_hardest_contrastive_loss_prefers_matching_descriptors():

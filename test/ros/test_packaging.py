@@ -322,7 +322,7 @@ def test_runtime_files_cover_what_the_code_reads():
     for name in RegistrationConfig.preset_names():
         config = RegistrationConfig.preset(name)
         preset = config.weights_preset or name
-        candidates = [confidence_model_path(preset), confidence_model_path('fast')]
+        candidates = [confidence_model_path(preset)]
         if config.descriptor.kind == 'network':
             candidates.append(shipped_weights_path(preset))
         read |= {p.resolve().relative_to(packages_parent).as_posix()

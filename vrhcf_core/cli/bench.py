@@ -72,7 +72,9 @@ def run(args) -> int:
     if args.ablations:
         run_ablations(pairs_per_category=pairs, seeds=args.seeds, device=args.device,
                       output=args.output or 'bench/ablations.json',
-                      markdown=args.markdown or 'bench/ablations.md')
+                      markdown=args.markdown or 'bench/ablations.md',
+                      command=shlex.join(['vrhcf', 'bench', '--ablations', '--seeds',
+                                          *map(str, args.seeds), '--pairs', str(pairs)]))
         return 0
     run_bench(pairs_per_category=pairs, quick=args.quick, device=args.device, seed=args.seed,
               output=args.output or 'bench/bench.json',

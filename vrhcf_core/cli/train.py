@@ -50,6 +50,14 @@ def add_arguments(parser) -> None:
                         help='training pairs per (scan, variant)')
     parser.add_argument('--real-val-pairs-per-scan', type=int, default=1,
                         help='validation pairs per (scan, variant), other pair indices')
+    parser.add_argument('--distill-from', default=None, metavar='WEIGHTS',
+                        help="a trained teacher's weights (of --teacher-preset, on the same "
+                             'grids): the student also regresses its descriptors and their '
+                             "in-batch similarities (how the 'lite' weights are made)")
+    parser.add_argument('--teacher-preset', default='fast',
+                        help='preset of the --distill-from weights')
+    parser.add_argument('--distill-weight', type=float, default=1.0,
+                        help='weight of the distillation term beside the contrastive loss')
     parser.add_argument('--real-overlap', type=float, nargs=2, default=(0.1, 0.7),
                         metavar=('MIN', 'MAX'), help='overlap range of the scan pairs')
 
@@ -68,6 +76,10 @@ def run(args) -> int:
     for flag in ('real_pairs_per_scan', 'real_val_pairs_per_scan'):
         if getattr(args, flag) < 1:
             raise ValueError(f'--{flag.replace("_", "-")}: must be >= 1')
+    if args.distill_from and not Path(args.distill_from).is_file():
+        raise ValueError(f'--distill-from: {args.distill_from}: no such file')
+    if not (math.isfinite(args.distill_weight) and args.distill_weight >= 0.0):
+        raise ValueError(f'--distill-weight: must be >= 0, got {args.distill_weight}')
     if args.real and not Path(args.real).exists():
         raise ValueError(f'--real: {args.real}: no such file or directory')
     # One thread: on a shared 2-core machine torch's default 2 threads run many times slower.
@@ -85,7 +97,10 @@ def run(args) -> int:
                         real_root=Path(args.real) if args.real else None,
                         real_variants=variants, real_pairs_per_scan=args.real_pairs_per_scan,
                         real_val_pairs_per_scan=args.real_val_pairs_per_scan,
-                        real_overlap=tuple(args.real_overlap))
+                        real_overlap=tuple(args.real_overlap),
+                        distill_from=Path(args.distill_from) if args.distill_from else None,
+                        teacher_preset=args.teacher_preset,
+                        distill_weight=args.distill_weight)
     summary = train(opts)
     print(json.dumps({k: v for k, v in summary.items() if k != 'history'}, indent=2))
     return 0 if math.isfinite(summary['best_val_IR']) else 1

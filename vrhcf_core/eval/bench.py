@@ -30,7 +30,7 @@ from vrhcf_core.config import RegistrationConfig
 from vrhcf_core.eval.baselines import make_method
 from vrhcf_core.eval.evaluation import PairRecord, evaluate_method, summarize_records, write_report
 from vrhcf_core.eval.pair_protocol import InMemoryPair
-from vrhcf_core.kernels import machine_record, machine_summary
+from vrhcf_core.kernels import machine_record, machine_summary, source_commit
 from vrhcf_core.registrar import Registrar, default_preset
 from vrhcf_core.weights import has_shipped_weights
 
@@ -287,8 +287,10 @@ def run_ablations(*, pairs_per_category: int, seeds: Sequence[int] = ABLATION_SE
                   device: str = 'auto', output: str | None = None,
                   markdown: str | None = None, base: RegistrationConfig | None = None,
                   scenarios: Sequence[str] = SCENARIOS,
-                  difficulties: Sequence[str] = DIFFICULTIES, progress: bool = True) -> dict:
-    """The Table-5-shaped ablation over `seeds`; writes JSON / markdown, prints the table."""
+                  difficulties: Sequence[str] = DIFFICULTIES, progress: bool = True,
+                  command: str = '') -> dict:
+    """The Table-5-shaped ablation over `seeds`; writes JSON / markdown (with `command`, the
+    source commit and the machine), prints the table."""
     seeds = [int(s) for s in seeds]
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f'seeds: need distinct suite seeds, got {seeds}')
@@ -313,8 +315,12 @@ def run_ablations(*, pairs_per_category: int, seeds: Sequence[int] = ABLATION_SE
     pairs = len(scenarios) * len(difficulties) * pairs_per_category
     table = ablation_markdown(rows, aggregate, seeds=seeds, pairs=pairs,
                               title=f'vrhcf bench --ablations (base {rows[0].config.name}, '
-                                    f'wall {wall:.0f} s)') + f'\nMachine: {machine_summary()}\n'
+                                    f'wall {wall:.0f} s)')
+    commit = source_commit()
+    table += ((f'\nCommand: `{command}`\n' if command else '') + f'\nCommit: {commit}\n'
+              + f'\nMachine: {machine_summary()}\n')
     report = {
+        'command': command, 'commit': commit,
         'base_preset': rows[0].config.name, 'seeds': seeds,
         'suite_seeds': [suite_seed(s) for s in seeds], 'pairs_per_seed': pairs,
         'rows': [{k: v for k, v in asdict(row).items() if k != 'config'} for row in rows],

@@ -35,7 +35,7 @@ import numpy as np
 from vrhcf_core.config import FilterConfig, PoseConfig, RegistrationConfig
 from vrhcf_core.eval.metrics import inlier_ratio, pair_record
 from vrhcf_core.filtering import filter_from_config, hierarchical_layers
-from vrhcf_core.kernels import machine_record, machine_summary
+from vrhcf_core.kernels import machine_record, machine_summary, source_commit
 from vrhcf_core.pose import ransac_pose, weighted_svd
 from vrhcf_core.transforms import apply_transform, random_transform
 
@@ -293,10 +293,12 @@ def run_layer_sweep(*, synthetic_seeds: Sequence[int] = (0, 1, 2),
                  if not r['category'].startswith(('synthetic', 'real'))]
     summary = {**summarize_sweep(simulated), **summarize_sweep(results)}
     wall = time.perf_counter() - start
+    commit = source_commit()
     table = (sweep_markdown(summary, title=f'vrhcf bench --layer-sweep (wall {wall:.0f} s)')
              + (f'\nCommand: `{command}`\n' if command else '')
-             + f'\nMachine: {machine_summary()}\n')
-    report = {'command': command, 'layers': layers, 'keep_ratio': config.filtering.keep_ratio,
+             + f'\nCommit: {commit}\n\nMachine: {machine_summary()}\n')
+    report = {'command': command, 'commit': commit, 'layers': layers,
+              'keep_ratio': config.filtering.keep_ratio,
               'correspondence_preset': correspondence_preset,
               'synthetic_seeds': [int(s) for s in synthetic_seeds],
               'synthetic_settings': [list(s) for s in settings],

@@ -20,11 +20,12 @@ import time
 
 import numpy as np
 
-from vrhcf_core.config import RegistrationConfig
+from vrhcf_core.config import PRESETS, RegistrationConfig
 from vrhcf_core.descriptors import resolve_device
 from vrhcf_core.eval.scans import find_scans
 from vrhcf_core.training.loss import (
     describe_grids,
+    distillation_loss,
     evaluate_patch_matching,
     hardest_contrastive_loss,
 )
@@ -67,6 +68,11 @@ class TrainOptions:
     real_pairs_per_scan: int = 8  # per (scan, variant), training
     real_val_pairs_per_scan: int = 1  # per (scan, variant), validation (other pair indices)
     real_overlap: tuple[float, float] = (0.1, 0.7)
+    # knowledge distillation: a trained teacher network (weights of `teacher_preset`, on the
+    # same grid) whose descriptors the student also regresses (loss.distillation_loss)
+    distill_from: Path | None = None
+    teacher_preset: str = 'fast'
+    distill_weight: float = 1.0
 
 
 def _file_digest(path: Path) -> str:
@@ -127,11 +133,13 @@ def _training_data(opts: TrainOptions, config: RegistrationConfig):
     cache = Path(opts.data_dir) if opts.data_dir else None
     vg = config.voxel_grid
     norm = '_raw'  # unnormalized grids (any normalization is applied after loading)
-    grid = {'preset': config.name, 'grid': [vg.num_radial, vg.num_latitude, vg.num_longitude],
+    # presets that mine the same grids (fast and its distilled lite) share one cached set
+    mined_as = _mined_as(config)
+    grid = {'preset': mined_as, 'grid': [vg.num_radial, vg.num_latitude, vg.num_longitude],
             'normalization': vg.normalization, 'soft': vg.soft,
             'radius_m': config.patches.radius_m, 'num_points': config.patches.num_points,
             'keypoints': opts.keypoints_per_pair, 'seed': opts.seed}
-    tag = (f'{config.name}_{vg.num_radial}x{vg.num_latitude}x{vg.num_longitude}{norm}'
+    tag = (f'{mined_as}_{vg.num_radial}x{vg.num_latitude}x{vg.num_longitude}{norm}'
            f'_k{opts.keypoints_per_pair}_s{opts.seed}_v2')
     if opts.sim_partial_share > 0.0:  # share 0 keeps the earlier cache names valid
         partial = {'share': opts.sim_partial_share, 'range': list(opts.sim_partial_overlap)}
@@ -208,6 +216,9 @@ def train(opts: TrainOptions, *, data: tuple[MinedPatches, MinedPatches] | None 
     first_real_group = (opts.train_pairs if description['real_scans']
                         else int(train_set.group.max()) + 1)
     model = network_for(config).to(device)
+    teacher_source = teacher_target = None
+    if opts.distill_from:
+        teacher_source, teacher_target = _teacher_descriptors(opts, config, train_set, device)
     first_epoch, best = 0, -1.0
     if opts.resume:
         meta = load_weights(model, opts.resume)
@@ -254,6 +265,10 @@ def train(opts: TrainOptions, *, data: tuple[MinedPatches, MinedPatches] | None 
             positive = model(target_t[idx].to(device))
             loss, pos_d, neg_d = hardest_contrastive_loss(anchor, positive,
                                                           positions_t[idx].to(device))
+            if teacher_source is not None:
+                loss = loss + opts.distill_weight * 0.5 * (
+                    distillation_loss(anchor, teacher_source[idx].to(device))
+                    + distillation_loss(positive, teacher_target[idx].to(device)))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -282,6 +297,8 @@ def train(opts: TrainOptions, *, data: tuple[MinedPatches, MinedPatches] | None 
                 'normalization': config.voxel_grid.normalization,
                 'pooling': config.network.pooling,
                 'resumed_from': Path(opts.resume).name if opts.resume else '',
+                'distilled_from': Path(opts.distill_from).name if opts.distill_from else '',
+                'distill_weight': opts.distill_weight if opts.distill_from else 0.0,
                 'sim_patches': int(np.sum(train_set.group < first_real_group)),
                 'real_patches': int(np.sum(train_set.group >= first_real_group)),
                 **description,
@@ -295,6 +312,48 @@ def train(opts: TrainOptions, *, data: tuple[MinedPatches, MinedPatches] | None 
     if history:
         _plot_history(history, baseline, output.with_suffix('.png'))
     return summary
+
+
+def _grids_of(config: RegistrationConfig) -> tuple:
+    """What decides a preset's grids: their shape, normalization and patch."""
+    vg, pc = config.voxel_grid, config.patches
+    return (vg.num_radial, vg.num_latitude, vg.num_longitude, vg.normalization, vg.soft,
+            pc.radius_m, pc.num_points)
+
+
+def _mined_as(config: RegistrationConfig) -> str:
+    """Name of the first preset that mines what `config` mines (the grids, which are mined
+    unnormalized, and the clouds' voxel sizes: mining.mine_pair), else `config.name`."""
+    def mined(c: RegistrationConfig) -> tuple:
+        raw = c.with_stage(voxel_grid={'normalization': 'none'})
+        return (_grids_of(raw), c.source_preprocess.voxel_size_m, c.target_preprocess.voxel_size_m)
+
+    for name, preset in PRESETS.items():
+        if mined(preset) == mined(config):
+            return name
+    return config.name
+
+
+def _teacher_descriptors(opts: TrainOptions, config: RegistrationConfig,
+                         train_set: MinedPatches, device: str):
+    """The teacher's float32 descriptors of every training patch (computed once)."""
+    import torch
+
+    from vrhcf_core.network import network_for
+    from vrhcf_core.weights import load_weights
+
+    teacher_config = RegistrationConfig.preset(opts.teacher_preset)
+    if _grids_of(teacher_config) != _grids_of(config):
+        raise ValueError(f'distill_from: the teacher preset {opts.teacher_preset!r} describes '
+                         f'other grids {_grids_of(teacher_config)} than {config.name!r} '
+                         f'{_grids_of(config)}; a student learns from a teacher on its own '
+                         'grids')
+    teacher = network_for(teacher_config)
+    load_weights(teacher, opts.distill_from)
+    teacher = teacher.to(device).eval()
+    LOGGER.info('distilling from %s (%s preset)', opts.distill_from, opts.teacher_preset)
+    return (torch.from_numpy(describe_grids(teacher, train_set.source, device=device)),
+            torch.from_numpy(describe_grids(teacher, train_set.target, device=device)))
 
 
 def _pair_batches(group: np.ndarray, batch_size: int, rng: np.random.Generator) -> list:

@@ -9,8 +9,8 @@ import numpy as np
 
 from vrhcf_core.descriptors import DescriptorExtractor
 
-__all__ = ['NEG_MARGIN', 'POS_MARGIN', 'describe_grids', 'evaluate_patch_matching',
-           'hardest_contrastive_loss']
+__all__ = ['NEG_MARGIN', 'POS_MARGIN', 'describe_grids', 'distillation_loss',
+           'evaluate_patch_matching', 'hardest_contrastive_loss']
 
 POS_MARGIN = 0.1
 NEG_MARGIN = 1.4
@@ -36,6 +36,16 @@ def hardest_contrastive_loss(anchor, positive, positions=None, *, pos_margin=POS
     loss = (torch.relu(pos - pos_margin).pow(2).mean()
             + torch.relu(neg_margin - hardest).pow(2).mean())
     return loss, float(pos.detach().mean()), float(hardest.detach().mean())
+
+
+def distillation_loss(student, teacher):
+    """Knowledge distillation on (B, D) unit descriptors: the mean squared L2 distance of the
+    student's descriptors to the teacher's (2 - 2 cos), plus the mean squared difference of
+    their in-batch similarity matrices (B, B), so the student keeps which patches the teacher
+    finds alike, which is what nearest-neighbour matching reads."""
+    pointwise = (student - teacher).pow(2).sum(dim=1).mean()
+    relational = (student @ student.T - teacher @ teacher.T).pow(2).mean()
+    return pointwise + relational
 
 
 def describe_grids(model, grids: np.ndarray, *, device: str, batch_size: int = 512) -> np.ndarray:
