@@ -245,6 +245,16 @@ class PoseConfig:
     icp_refine: bool = False
     icp_max_correspondence_distance_m: float = 0.05
     icp_max_iterations: int = 30
+    # after ICP, for two LiDARs of one rig: point-to-plane ICP on the scene's surfaces at
+    # structure_voxel_m (0: the clouds as given, before the preprocessing's voxels and point cap;
+    # its ranges and crops apply), the planes from the cloud covering more of the scene
+    # (vrhcf_core/structure.py)
+    structure_refine: bool = False
+    structure_voxel_m: float = 0.0
+    # with structure_refine, in place of its six-degree ICP: level the source's ground onto the
+    # target's (tilt, height), then yaw and the shift along it off the ground (ground.py)
+    ground_plane: bool = False
+    ground_plane_distance_m: float = 0.04  # the ground fit's inlier distance (its returns' noise)
 
     def __post_init__(self) -> None:
         _choice(self.method, 'pose.method', POSE_METHODS)
@@ -256,6 +266,12 @@ class PoseConfig:
                f'must be in (0, 1), got {self.ransac_confidence}')
         _check(self.icp_max_correspondence_distance_m > 0.0, 'icp_max_correspondence_distance_m',
                f'must be > 0, got {self.icp_max_correspondence_distance_m}')
+        _check(self.ground_plane_distance_m > 0.0, 'pose.ground_plane_distance_m',
+               f'must be > 0, got {self.ground_plane_distance_m}')
+        _check(self.structure_voxel_m >= 0.0, 'pose.structure_voxel_m',
+               f'must be >= 0 (0 = the clouds as given), got {self.structure_voxel_m}')
+        _check(self.structure_refine or not self.ground_plane, 'pose.ground_plane',
+               'is a step of the structure refinement: set pose.structure_refine too')
 
 
 @dataclass(frozen=True)
@@ -438,7 +454,9 @@ def scaled(config: RegistrationConfig, factor: float, *, name: str) -> Registrat
                           nms_radius_m=f.nms_radius_m * factor),
         pose=replace(pose, inlier_threshold_m=pose.inlier_threshold_m * factor,
                      icp_max_correspondence_distance_m=(
-                         pose.icp_max_correspondence_distance_m * factor)),
+                         pose.icp_max_correspondence_distance_m * factor),
+                     structure_voxel_m=pose.structure_voxel_m * factor,
+                     ground_plane_distance_m=pose.ground_plane_distance_m * factor),
         acceptance=replace(config.acceptance,
                            overlap_threshold_m=config.acceptance.overlap_threshold_m * factor),
     )

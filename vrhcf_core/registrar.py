@@ -45,6 +45,7 @@ from vrhcf_core.scoring import (
     judge,
     load_confidence_model,
 )
+from vrhcf_core.structure import refine_on_structure
 from vrhcf_core.transforms import apply_transform, make_transform
 
 __all__ = ['CloudFeatures', 'InputError', 'Registrar', 'RegistrationResult', 'default_preset',
@@ -70,6 +71,8 @@ class CloudFeatures:
     sample: np.ndarray  # (S, 3) fixed subset of points that scores candidate poses
     timings: dict = field(default_factory=dict)  # seconds of preprocess .. descriptor
     _tree: cKDTree | None = field(default=None, repr=False)
+    # (N'', 3) float32 at pose.structure_voxel_m, with pose.structure_refine (else None)
+    structure: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def tree(self) -> cKDTree:
@@ -248,7 +251,14 @@ class Registrar:
         sample = _cap(cloud, FITNESS_SAMPLE, rng)  # (<= FITNESS_SAMPLE, 3) scores every pose
         # the pair half searches the target's KD-tree: built here, in the side's own thread
         tree = cKDTree(cloud) if side == 'target' else None
-        return CloudFeatures(side, cloud, keypoints, descriptors, sample, timings, _tree=tree)
+        structure = None
+        if cfg.pose.structure_refine:  # the structure stage's own, finer cloud
+            start = time.perf_counter()
+            structure = _preprocess(points, replace(
+                preprocess, voxel_size_m=cfg.pose.structure_voxel_m, max_points=0), rng, side)
+            timings['preprocess'] += time.perf_counter() - start
+        return CloudFeatures(side, cloud, keypoints, descriptors, sample, timings, _tree=tree,
+                             structure=structure)
 
     def register(self, source: np.ndarray, target: np.ndarray) -> RegistrationResult:
         """Estimate T_target_source for source (N, 3) and target (M, 3) clouds in metres.
@@ -324,6 +334,17 @@ class Registrar:
             start = time.perf_counter()
             T = self._refine(source_pts, target_pts, T, target_tree, source_sample, rng)
             timings['refine'] = time.perf_counter() - start
+        if cfg.pose.structure_refine and message == '':  # vrhcf_core/structure.py
+            start = time.perf_counter()
+            pose = cfg.pose
+            T, _ = refine_on_structure(
+                source.structure if source.structure is not None else source_pts,
+                target.structure if target.structure is not None else target_pts, T,
+                max_correspondence_distance=pose.icp_max_correspondence_distance_m,
+                max_iterations=pose.icp_max_iterations, ground_plane=pose.ground_plane,
+                ground_distance_m=pose.ground_plane_distance_m,
+                rng=np.random.default_rng([cfg.seed, len(SIDES) + 2]))
+            timings['refine'] = timings.get('refine', 0.0) + time.perf_counter() - start
 
         start = time.perf_counter()
         # the rival (a filter run: torch) in the helper thread, the rest (KD-tree searches) here.

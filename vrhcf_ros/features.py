@@ -29,7 +29,7 @@ F = TypeVar('F')
 # scipy's cKDTree holds a float64 copy of the points (24 B), their index (8 B) and about one
 # node (~80 B) per 16 points: ~40 B per point, rounded up.
 KDTREE_BYTES_PER_POINT = 48
-_ARRAY_FIELDS = ('points', 'keypoints', 'descriptors', 'sample')
+_ARRAY_FIELDS = ('points', 'keypoints', 'descriptors', 'sample', 'structure')
 
 
 @dataclass(frozen=True)
