@@ -88,6 +88,7 @@ import time
 
 import numpy as np
 
+from vrhcf_core.eval.scans import SPLITS
 from vrhcf_core.kernels import machine_record, machine_summary
 
 
@@ -458,7 +459,7 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser('compare', help='vrhcf against FPFH + RANSAC on real-scan pairs')
     p.add_argument('--root', required=True, help='directory of real scans')
-    p.add_argument('--split', default='heldout', choices=('train', 'heldout', 'all'))
+    p.add_argument('--split', default='heldout', choices=SPLITS)
     p.add_argument('--pairs-per-scan', type=int, default=3)
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--preset', default='fast')

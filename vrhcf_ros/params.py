@@ -271,6 +271,10 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('calibrate_sweep_voxel_m', 0.05,
               'Calibrate mode: the accumulation grid of calibrate_sweeps (m): returns within one '
               'voxel are averaged.', min_value=1e-4, max_value=10.0),
+    ParamSpec('structure_refine', False,
+              'Refine each pose by point-to-plane ICP on the scene surfaces at full resolution '
+              '(pose.structure_refine, vrhcf_core/structure.py): two LiDARs of one rig.',
+              read_only=True),
     ParamSpec('calibration.min_samples', 10,
               'Accepted estimates needed before the calibration can converge.', min_value=1,
               max_value=100_000),
@@ -448,8 +452,10 @@ def registration_config(values: Mapping[str, Any], base: Any) -> Any:
     # each holds (peak RSS of 10 registrations 403 -> 380 MB in one process, same speed).
     descriptor = replace(base.descriptor,
                          batch_size=min(base.descriptor.batch_size, NODE_DESCRIPTOR_BATCH))
+    pose = replace(base.pose, structure_refine=(base.pose.structure_refine
+                                                or bool(values.get('structure_refine', False))))
     return replace(base, seed=int(values['seed']), keypoints=keypoints, descriptor=descriptor,
-                   acceptance=acceptance_config(values, base.acceptance),
+                   pose=pose, acceptance=acceptance_config(values, base.acceptance),
                    source_preprocess=preprocess_config(values, 'source', base.source_preprocess),
                    target_preprocess=preprocess_config(values, 'target', base.target_preprocess))
 

@@ -108,6 +108,13 @@ def test_split_find_scans_and_dataset(tmp_path, room):
     source, target = data[0].load()
     assert data[0].meta['split'] == 'train' and data[0].T_target_source.shape == (4, 4)
     assert len(source) > 300 and len(target) > 300
+    # validation: the training scans' pairs that training and the confidence fit never read
+    validation = ScanDataset(tmp_path, split='validation', variants=['density'],
+                             pairs_per_scan=2)
+    assert [p.name for p in validation] == ['my_scan/density/1000', 'my_scan/density/1001']
+    assert [p.stem for p in find_scans(tmp_path, split='validation')] == ['my_scan']
+    other_source, _ = validation[0].load()
+    assert other_source.shape != source.shape or not np.allclose(other_source, source)
     with pytest.raises(DatasetError, match='variants'):
         ScanDataset(tmp_path, variants=['mesh'])
     with pytest.raises(DatasetError, match='split'):

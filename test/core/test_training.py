@@ -211,6 +211,11 @@ def test_mine_scans_mines_training_scans_and_refuses_held_out_ones(tmp_path):
     np.save(held, room)
     with pytest.raises(ValueError, match='held out'):
         mine_scans([held], config, **kwargs)
+    from vrhcf_core.eval.scans import VALIDATION_FIRST_INDEX
+
+    with pytest.raises(ValueError, match='validation split'):  # those pairs choose knobs
+        mine_scans([tmp_path / 'my_scan.npy'], config,
+                   **{**kwargs, 'first_index': VALIDATION_FIRST_INDEX})
 
 
 def test_train_cli_mixes_real_scans_and_adapts_with_resume(tmp_path, capsys):

@@ -71,16 +71,19 @@ from vrhcf_core.sim.sensors import LivoxLidar, SpinningLidar
 from vrhcf_core.transforms import apply_transform, inverse_transform, random_transform
 
 __all__ = ['ALL_VARIANTS', 'DEFAULT_OVERLAP', 'HELDOUT_SCANS', 'HELDOUT_VARIANTS', 'RIG_OVERLAP',
-           'SCAN_SUFFIXES', 'SPLITS', 'STREET_SCALE', 'TRAIN_SCANS', 'VARIANTS', 'ScanDataset',
-           'ScanPair', 'find_scans', 'length_scale', 'load_scan', 'make_rig_pair',
-           'make_scan_pair', 'scan_split']
+           'SCAN_SUFFIXES', 'SPLITS', 'STREET_SCALE', 'TRAIN_SCANS', 'VALIDATION_FIRST_INDEX',
+           'VARIANTS', 'ScanDataset', 'ScanPair', 'find_scans', 'length_scale', 'load_scan',
+           'make_rig_pair', 'make_scan_pair', 'scan_split']
 
 VARIANTS = ('density', 'sfm', 'lidar')
 # variants no training reads (`mine_scans` refuses them): a LiDAR family to report held-out
 # RR on beside the in-distribution 'lidar'
 HELDOUT_VARIANTS = ('lidar_unseen', 'rig')
 ALL_VARIANTS = VARIANTS + HELDOUT_VARIANTS
-SPLITS = ('train', 'heldout', 'all')
+# 'validation': pairs of the training scans at pair indices no training or confidence fit
+# reads (from VALIDATION_FIRST_INDEX on), for choosing knobs without touching the held-out scans
+SPLITS = ('train', 'validation', 'heldout', 'all')
+VALIDATION_FIRST_INDEX = 1000
 SCAN_SUFFIXES = ('.npy', '.pcd', '.ply')
 DEFAULT_OVERLAP = (0.2, 0.7)
 RIG_OVERLAP = (0.15, 0.45)  # a side LiDAR sees about a third of what the roof one does
@@ -154,7 +157,8 @@ def find_scans(root: str | Path, *, split: str = 'all', max_depth: int = 2) -> l
         raise DatasetError(f'{root}: several scans named {", ".join(duplicates)} (the scan name '
                            f'is the file stem and must be unique)')
     found = sorted(found, key=lambda p: p.stem)
-    return [p for p in found if split == 'all' or scan_split(p.stem) == split]
+    wanted = 'train' if split == 'validation' else split  # validation: other pairs of these
+    return [p for p in found if split == 'all' or scan_split(p.stem) == wanted]
 
 
 def _pair_rng(name: str, variant: str, index: int, seed: int) -> np.random.Generator:
@@ -631,8 +635,10 @@ class _LazyScanPair:
 
 
 class ScanDataset:
-    """Scan-derived pairs of the scans under `root` in `split` ('train' | 'heldout' | 'all'):
-    `pairs_per_scan` pairs per (scan, variant), built lazily and deterministically. `sweeps`:
+    """Scan-derived pairs of the scans under `root` in `split` ('train' | 'validation' |
+    'heldout' | 'all'): `pairs_per_scan` pairs per (scan, variant), built lazily and
+    deterministically; 'validation' takes the training scans' pairs from index
+    VALIDATION_FIRST_INDEX on, which training and the confidence fit never read. `sweeps`:
     the rig variant's side sweeps per pair (`make_rig_pair`); the other variants have one."""
 
     def __init__(self, root: str | Path, *, split: str = 'heldout',
@@ -653,7 +659,8 @@ class ScanDataset:
         self.scans = find_scans(root, split=split)
         if not self.scans:
             raise DatasetError(f'{self.root}: no {split} scans (.npy/.pcd/.ply) found')
-        self.pairs = [_LazyScanPair(path=path, variant=variant, index=i, seed=seed,
+        first = VALIDATION_FIRST_INDEX if split == 'validation' else 0
+        self.pairs = [_LazyScanPair(path=path, variant=variant, index=first + i, seed=seed,
                                     overlap=self.overlap, sweeps=sweeps)
                       for path in self.scans for variant in variants
                       for i in range(pairs_per_scan)]

@@ -22,7 +22,13 @@ from scipy.spatial import cKDTree
 
 from vrhcf_core.config import RegistrationConfig
 from vrhcf_core.descriptors import describe_keypoints
-from vrhcf_core.eval.scans import VARIANTS, load_scan, make_scan_pair, scan_split
+from vrhcf_core.eval.scans import (
+    VALIDATION_FIRST_INDEX,
+    VARIANTS,
+    load_scan,
+    make_scan_pair,
+    scan_split,
+)
 from vrhcf_core.keypoints import sample_keypoints
 from vrhcf_core.preprocess import preprocess_cloud
 from vrhcf_core.sim.overlap import check_overlap_range
@@ -235,6 +241,10 @@ def mine_scans(scans: Sequence[Path], config: RegistrationConfig, *, variants: S
     held = [Path(p).stem for p in scans if scan_split(Path(p).stem) != 'train']
     if held:
         raise ValueError(f'real training scans: {", ".join(held)} are held out for evaluation')
+    if first_index + pairs_per_scan > VALIDATION_FIRST_INDEX:
+        raise ValueError(f'real training pairs: indices {first_index}..'
+                         f'{first_index + pairs_per_scan - 1} reach the validation split '
+                         f'(from {VALIDATION_FIRST_INDEX}), which training must not read')
     if cache is not None and Path(cache).is_file():
         LOGGER.info('using cached patches %s', cache)
         return MinedPatches.load(Path(cache))
