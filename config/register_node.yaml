@@ -77,6 +77,9 @@
     # below) into one registration (calibrate mode); 1 = every pair on its own.
     calibrate_sweeps: 1
     calibrate_sweep_voxel_m: 0.05
+    # Two LiDARs of one rig: refine each pose by point-to-plane ICP on the scene's surfaces at
+    # full resolution (with preset: outdoor; vrhcf_core/weights/MODEL_CARD.md, "Rig pairs").
+    structure_refine: false
     calibration:
       # calibrate mode proposes; ~/commit_calibration (or auto_commit: the first converged
       # estimate of a run) puts it on /tf_static once and writes the files.

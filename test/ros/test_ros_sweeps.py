@@ -77,6 +77,21 @@ def test_calibrate_mode_registers_each_accumulation_of_sweeps(rng):
     assert transforms[-1].child_frame_id == SOURCE_FRAME
 
 
+def test_structure_refine_parameter_reaches_the_registrar(rng):
+    captured = {}
+    registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
+    parameters = {'mode': 'calibrate', 'warmup': False, 'structure_refine': True,
+                  'preset': 'outdoor'}
+    with running(registrar_factory=factory_for(registrar, captured), parameters=parameters):
+        pass
+    pose = captured['config'].pose
+    assert pose.structure_refine and not pose.ground_plane
+    with running(registrar_factory=factory_for(registrar, captured),
+                 parameters={'warmup': False}):
+        pass
+    assert not captured['config'].pose.structure_refine
+
+
 def _pair(points, frames=('s', 't'), stamp_ns=0):
     clouds = [Cloud(points.astype(np.float32), frame_id=frame, stamp=None, stamp_ns=stamp_ns,
                     received_s=0.0) for frame in frames]
