@@ -70,5 +70,8 @@ def test_bad_sweeps_are_refused(street, tmp_path):
     np.save(tmp_path / 'street.npy', street.astype(np.float32))
     with pytest.raises(DatasetError, match='sweeps'):
         ScanDataset(tmp_path, split='all', variants=['rig'], sweeps=0)
-    dataset = ScanDataset(tmp_path, split='all', variants=['rig'], pairs_per_scan=1, sweeps=3)
-    assert dataset[0].sweeps == 3
+    with pytest.raises(DatasetError, match='sweep_voxel_m'):
+        ScanDataset(tmp_path, split='all', variants=['rig'], sweeps=2, sweep_voxel_m=0.0)
+    dataset = ScanDataset(tmp_path, split='all', variants=['rig'], pairs_per_scan=1, sweeps=3,
+                          sweep_voxel_m=0.02)
+    assert dataset[0].sweeps == 3 and dataset[0].sweep_voxel_m == 0.02

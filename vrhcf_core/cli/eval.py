@@ -5,7 +5,14 @@ import sys
 
 from vrhcf_core.eval.engine import ENGINES, evaluate
 from vrhcf_core.eval.evaluation import write_report
-from vrhcf_core.eval.scans import ALL_VARIANTS, DEFAULT_OVERLAP, SPLITS, VARIANTS, ScanDataset
+from vrhcf_core.eval.scans import (
+    ALL_VARIANTS,
+    DEFAULT_OVERLAP,
+    RIG_SWEEP_VOXEL_M,
+    SPLITS,
+    VARIANTS,
+    ScanDataset,
+)
 from vrhcf_core.sim.overlap import check_overlap_range
 
 __all__ = ['add_arguments', 'load_dataset', 'run']
@@ -30,6 +37,8 @@ def add_arguments(parser) -> None:
     parser.add_argument('--sweeps', type=int, default=1,
                         help='scans, rig variant: sweeps of the side LiDAR accumulated per pair '
                              "(a parked car's static scene; see make_rig_pair)")
+    parser.add_argument('--sweep-voxel', type=float, default=RIG_SWEEP_VOXEL_M,
+                        help='scans, rig variant: the grid (m) the sweeps are accumulated on')
     parser.add_argument('--scan-overlap', type=float, nargs=2, default=DEFAULT_OVERLAP,
                         metavar=('MIN', 'MAX'), help='scans: overlap range of the crops')
     parser.add_argument('--method', action='append', default=None,
@@ -72,7 +81,8 @@ def load_dataset(args) -> list:
         try:
             pairs = list(ScanDataset(args.root, split=args.split, variants=variants,
                                      pairs_per_scan=args.pairs_per_scan, seed=args.seed,
-                                     overlap=tuple(args.scan_overlap), sweeps=args.sweeps))
+                                     overlap=tuple(args.scan_overlap), sweeps=args.sweeps,
+                                     sweep_voxel_m=args.sweep_voxel))
         except datasets.DatasetError as exc:
             raise ValueError(f'--root/--variants: {exc}') from exc
     else:

@@ -71,6 +71,7 @@ from vrhcf_core.sim.sensors import LivoxLidar, SpinningLidar
 from vrhcf_core.transforms import apply_transform, inverse_transform, random_transform
 
 __all__ = ['ALL_VARIANTS', 'DEFAULT_OVERLAP', 'HELDOUT_SCANS', 'HELDOUT_VARIANTS', 'RIG_OVERLAP',
+           'RIG_SWEEP_VOXEL_M',
            'SCAN_SUFFIXES', 'SPLITS', 'STREET_SCALE', 'TRAIN_SCANS', 'VALIDATION_FIRST_INDEX',
            'VARIANTS', 'ScanDataset', 'ScanPair', 'find_scans', 'length_scale', 'load_scan',
            'make_rig_pair', 'make_scan_pair', 'scan_split']
@@ -604,9 +605,11 @@ class _LazyScanPair:
     truth and meta are those of the last build."""
 
     def __init__(self, *, path: Path, variant: str, index: int, seed: int,
-                 overlap: tuple[float, float], sweeps: int = 1):
+                 overlap: tuple[float, float], sweeps: int = 1,
+                 sweep_voxel_m: float = RIG_SWEEP_VOXEL_M):
         self.path, self.variant, self.index = path, variant, index
         self.seed, self.overlap, self.sweeps = seed, overlap, sweeps
+        self.sweep_voxel_m = sweep_voxel_m
         self.name = f'{path.stem}/{variant}/{index}'
         self.category = f'scans/{variant}'
         self.meta: dict = {'scan': path.stem, 'variant': variant, 'index': index,
@@ -616,7 +619,8 @@ class _LazyScanPair:
     def build(self) -> ScanPair:
         if self.variant == 'rig':
             pair = make_rig_pair(load_scan(self.path), name=self.path.stem, index=self.index,
-                                 seed=self.seed, sweeps=self.sweeps)
+                                 seed=self.seed, sweeps=self.sweeps,
+                                 sweep_voxel_m=self.sweep_voxel_m)
         else:
             pair = make_scan_pair(load_scan(self.path), name=self.path.stem,
                                   variant=self.variant, index=self.index, seed=self.seed,
@@ -639,11 +643,13 @@ class ScanDataset:
     'heldout' | 'all'): `pairs_per_scan` pairs per (scan, variant), built lazily and
     deterministically; 'validation' takes the training scans' pairs from index
     VALIDATION_FIRST_INDEX on, which training and the confidence fit never read. `sweeps`:
-    the rig variant's side sweeps per pair (`make_rig_pair`); the other variants have one."""
+    the rig variant's side sweeps per pair, accumulated on a `sweep_voxel_m` grid
+    (`make_rig_pair`); the other variants have one."""
 
     def __init__(self, root: str | Path, *, split: str = 'heldout',
                  variants: Sequence[str] = VARIANTS, pairs_per_scan: int = 2, seed: int = 0,
-                 overlap: tuple[float, float] = DEFAULT_OVERLAP, sweeps: int = 1):
+                 overlap: tuple[float, float] = DEFAULT_OVERLAP, sweeps: int = 1,
+                 sweep_voxel_m: float = RIG_SWEEP_VOXEL_M):
         variants = tuple(variants)
         bad = [v for v in variants if v not in ALL_VARIANTS]
         if bad or not variants:
@@ -653,6 +659,8 @@ class ScanDataset:
             raise DatasetError(f'pairs_per_scan must be >= 1, got {pairs_per_scan}')
         if sweeps < 1:
             raise DatasetError(f'sweeps must be >= 1, got {sweeps}')
+        if not sweep_voxel_m > 0.0:
+            raise DatasetError(f'sweep_voxel_m must be > 0, got {sweep_voxel_m}')
         self.overlap = check_overlap_range(overlap)
         self.root = Path(root)
         self.split = split
@@ -661,7 +669,8 @@ class ScanDataset:
             raise DatasetError(f'{self.root}: no {split} scans (.npy/.pcd/.ply) found')
         first = VALIDATION_FIRST_INDEX if split == 'validation' else 0
         self.pairs = [_LazyScanPair(path=path, variant=variant, index=first + i, seed=seed,
-                                    overlap=self.overlap, sweeps=sweeps)
+                                    overlap=self.overlap, sweeps=sweeps,
+                                    sweep_voxel_m=sweep_voxel_m)
                       for path in self.scans for variant in variants
                       for i in range(pairs_per_scan)]
 
