@@ -1,6 +1,7 @@
 """Rig pairs with several sweeps of the side LiDAR (make_rig_pair(sweeps=N))."""
 import numpy as np
 import pytest
+from rig_scenes import grid_street
 from scipy.spatial import cKDTree
 
 from vrhcf_core.accumulate import accumulate_sweeps
@@ -11,26 +12,9 @@ from vrhcf_core.transforms import apply_transform
 OVERLAP = (0.02, 0.6)  # a uniformly sampled street shows a side sensor less than a real scan
 
 
-def _street(spacing_m=0.4):
-    """(N, 3) a ground 1.8 m below the roof sensor, two facades and a row of posts."""
-    g = np.arange(-30.0, 30.0, spacing_m)
-    a, b = np.meshgrid(g, g)
-    parts = [np.c_[a.ravel(), b.ravel(), np.full(a.size, -1.8)]]
-    h = np.arange(-1.8, 6.0, spacing_m)
-    for y in (-9.0, 11.0):
-        u, v = np.meshgrid(g, h)
-        parts.append(np.c_[u.ravel(), np.full(u.size, y), v.ravel()])
-    for x in np.arange(-25.0, 25.0, 7.0):
-        angle = np.arange(0.0, 2.0 * np.pi, 0.3)
-        u, v = np.meshgrid(angle, h)
-        parts.append(np.c_[x + 0.2 * np.cos(u.ravel()), 6.0 + 0.2 * np.sin(u.ravel()),
-                           v.ravel()])
-    return np.concatenate(parts)
-
-
 @pytest.fixture(scope='module')
 def street():
-    return _street()
+    return grid_street()
 
 
 def test_one_sweep_is_the_rig_pair_of_today(street):

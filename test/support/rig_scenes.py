@@ -57,3 +57,20 @@ def errors(T, T_true):
     delta = inverse_transform(T_true) @ T
     angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
     return angle, np.linalg.norm(T[:3, 3] - T_true[:3, 3])
+
+
+def grid_street(spacing_m=0.4):
+    """(N, 3) a ground 1.8 m below the roof sensor, two facades and a row of posts."""
+    g = np.arange(-30.0, 30.0, spacing_m)
+    a, b = np.meshgrid(g, g)
+    parts = [np.c_[a.ravel(), b.ravel(), np.full(a.size, -1.8)]]
+    h = np.arange(-1.8, 6.0, spacing_m)
+    for y in (-9.0, 11.0):
+        u, v = np.meshgrid(g, h)
+        parts.append(np.c_[u.ravel(), np.full(u.size, y), v.ravel()])
+    for x in np.arange(-25.0, 25.0, 7.0):
+        angle = np.arange(0.0, 2.0 * np.pi, 0.3)
+        u, v = np.meshgrid(angle, h)
+        parts.append(np.c_[x + 0.2 * np.cos(u.ravel()), 6.0 + 0.2 * np.sin(u.ravel()),
+                           v.ravel()])
+    return np.concatenate(parts)

@@ -505,7 +505,7 @@ def make_scan_pair(scan: np.ndarray, *, name: str, variant: str, index: int = 0,
 def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
                   overlap: tuple[float, float] = RIG_OVERLAP, max_attempts: int = 30,
                   scale: float | None = None, sweeps: int = 1,
-                  sweep_voxel_m: float = RIG_SWEEP_VOXEL_M) -> ScanPair:
+                  sweep_voxel_m: float = RIG_SWEEP_VOXEL_M, sweep_set: int = 0) -> ScanPair:
     """A multi-LiDAR rig pair from one real roof LiDAR scan (N, 3, metres, in the roof
     sensor's frame, z up): source the roof scan within 20-40 m, target what a sparse side LiDAR
     (16 or 32 rings, its spin axis tilted 35-55 deg sideways, mounted 0.6-1.0 m to the side and
@@ -518,9 +518,13 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
     scene of a parked car) accumulated on a `sweep_voxel_m` grid (`SweepAccumulator`: voxel
     means); each sweep fires at its own azimuth phase (uniform over one azimuth step) with its
     own range noise. The rig (mount, sensor, crop) is the one drawn for sweeps=1, so pairs of
-    one index differ only in the sweeps; meta['rig_sweeps'] holds N."""
+    one index differ only in the sweeps; meta['rig_sweeps'] holds N. `sweep_set` k > 0: another
+    N sweeps of the same rig, all at random phases, independent of set 0 and of each other
+    (the consecutive registrations of calibrate mode, `vrhcf_core/eval/rig_calibration.py`)."""
     if sweeps < 1:
         raise ValueError(f'sweeps must be >= 1, got {sweeps}')
+    if sweep_set < 0:
+        raise ValueError(f'sweep_set must be >= 0, got {sweep_set}')
     overlap = check_overlap_range(overlap)
     scale = length_scale(scan) if scale is None else float(scale)
     scan = np.asarray(scan, dtype=np.float64)
@@ -557,10 +561,12 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
                                                                         1.0 / scale))
         measured.append(round(result.overlap, 3))
         if overlap[0] <= result.overlap <= overlap[1]:
-            if sweeps > 1:  # a stream of their own: the rig is that of sweeps=1
+            if sweeps > 1 or sweep_set > 0:  # a stream of their own: the rig is that of set 0
+                key = [zlib.crc32(name.encode('utf-8')), int(index), int(seed), 0x5EE95]
                 sweep_rng = np.random.default_rng(np.random.SeedSequence(
-                    [zlib.crc32(name.encode('utf-8')), int(index), int(seed), 0x5EE95]))
-                target = _accumulated_sweeps(scan, lidar, T_roof_side, target, sweeps=sweeps,
+                    key + [int(sweep_set)] if sweep_set else key))
+                target = _accumulated_sweeps(scan, lidar, T_roof_side,
+                                             target if sweep_set == 0 else None, sweeps=sweeps,
                                              voxel_size_m=sweep_voxel_m, surfel_radius_m=surfel,
                                              rng=sweep_rng)
             meta = {'scan': name, 'variant': 'rig', 'index': int(index), 'seed': int(seed),
@@ -568,7 +574,7 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
                     'overlap_range': list(overlap), 'rig_reach_m': reach_m,
                     'rig_side_rings': rings, 'rig_tilt_deg': tilt_deg,
                     'rig_side_position_m': position.tolist(), 'rig_surfel_radius_m': surfel,
-                    'rig_sweeps': int(sweeps),
+                    'rig_sweeps': int(sweeps), 'rig_sweep_set': int(sweep_set),
                     'rig_sweep_voxel_m': float(sweep_voxel_m) if sweeps > 1 else None,
                     **result.as_meta(), 'num_source': int(len(source)),
                     'num_target': int(len(target)), 'length_scale': scale}
@@ -580,17 +586,22 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
 
 
 def _accumulated_sweeps(scan: np.ndarray, lidar: SpinningLidar, T_roof_side: np.ndarray,
-                        first: np.ndarray, *, sweeps: int, voxel_size_m: float,
+                        first: np.ndarray | None, *, sweeps: int, voxel_size_m: float,
                         surfel_radius_m: float, rng: np.random.Generator) -> np.ndarray:
-    """`first` (the rig's sweep) and sweeps - 1 more from the same mount, each at a random
-    firing-azimuth phase, accumulated on a `voxel_size_m` grid: (M, 3) float64."""
+    """`first` (the rig's sweep; None: none) and more sweeps from the same mount, `sweeps` in
+    all, each at a random firing-azimuth phase, accumulated on a `voxel_size_m` grid: (M, 3)
+    float64; a single sweep is returned as it is (no grid)."""
     accumulator = SweepAccumulator(voxel_size_m=voxel_size_m)
-    accumulator.add(first)
-    for _ in range(sweeps - 1):
+    clouds = [] if first is None else [first]
+    while len(clouds) < sweeps:
         phase = float(rng.uniform(0.0, lidar.azimuth_step_deg))
         sweep = replace(lidar, ring_azimuth_offsets_deg=(phase,) * lidar.num_rings)
-        accumulator.add(sweep.rescan_points(scan, T_roof_side, rng,
-                                            surfel_radius_m=surfel_radius_m).points)
+        clouds.append(sweep.rescan_points(scan, T_roof_side, rng,
+                                          surfel_radius_m=surfel_radius_m).points)
+    if len(clouds) == 1:
+        return np.asarray(clouds[0], dtype=np.float64)
+    for cloud in clouds:
+        accumulator.add(cloud)
     return accumulator.cloud().astype(np.float64)
 
 
