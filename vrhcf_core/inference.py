@@ -60,7 +60,7 @@ PROBE_PASS_MS = 20.0
 PROBE_MIN_COSINE = 0.999  # bf16 descriptors within this cosine of float32 (measured 0.9999)
 
 __all__ = ['FusedInferenceNet', 'NETWORK_PRECISIONS', 'bf16_supported', 'fuse_for_inference',
-           'resolve_precision']
+           'network_precision', 'resolve_precision']
 
 
 def resolve_precision(precision: str, device: str = 'cpu') -> str:
@@ -126,6 +126,13 @@ def _choose_precision(net: CylindricalConvNet) -> str:
         return _twin_ms(bf16, grids, budget_ms=2 * fp32_ms), fp32_ms, ''
 
     return kernels.choose('network', f'network/{_network_key(net)}', 'bf16', probe).path
+
+
+def network_precision(net: CylindricalConvNet, precision: str = 'auto') -> str:
+    """The precision `fuse_for_inference(net, precision)` runs `net` in on the CPU: explicit
+    values as given, 'auto' as measured (bf16 only where its probe took it)."""
+    resolved = resolve_precision(precision)
+    return _choose_precision(net) if precision == 'auto' else resolved
 
 
 def _pointwise_conv():
@@ -305,9 +312,8 @@ def fuse_for_inference(net: CylindricalConvNet, precision: str = 'auto') -> Fuse
     'auto' is measured: bf16 only where it runs on this CPU, agrees with float32 and is faster
     (`_choose_precision`); the fused conv + ReLU likewise (`FusedInferenceNet.fuse_relu`)."""
     device = next(net.parameters()).device
-    resolved = resolve_precision(precision, device.type)
-    if precision == 'auto' and device.type == 'cpu':
-        resolved = _choose_precision(net)
+    resolved = (network_precision(net, precision) if device.type == 'cpu'
+                else resolve_precision(precision, device.type))
     twin = FusedInferenceNet(net, precision=resolved).to(device)
     twin.fuse_relu()
     return twin

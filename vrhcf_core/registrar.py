@@ -128,11 +128,37 @@ class RegistrationResult:
         }
 
 
-def default_preset() -> str:
-    """'fast' when its trained weights are shipped, else 'handcrafted' (needs no weights)."""
+def default_preset(device: str = 'auto') -> str:
+    """The preset a user gets without naming one, chosen for this machine.
+
+    - 'fast' on a GPU, or where its network runs as its bf16 twin (the precision probe of
+      `vrhcf_core.inference` measured bf16 faster than float32 on this CPU: bf16 / AMX units);
+    - 'lite' where float32 is all this CPU runs fast: `fast` with the network distilled from
+      it at a third of its float32 cost (same grids, matching, filtering and verdict);
+    - 'handcrafted' when no trained weights are shipped (it needs none).
+
+    The decision is logged once; `vrhcf info` and every result's `preset` name it. Naming a
+    preset (`--preset`, the node's `preset`) overrides it.
+    """
     from vrhcf_core.weights import has_shipped_weights
 
-    return 'fast' if has_shipped_weights('fast') else 'handcrafted'
+    if not has_shipped_weights('fast'):
+        return 'handcrafted'
+    if not has_shipped_weights('lite') or resolve_device(device) != 'cpu':
+        return 'fast'
+    from vrhcf_core.inference import network_precision
+    from vrhcf_core.network import network_for
+
+    precision = network_precision(network_for(RegistrationConfig.preset('fast')))
+    name = 'fast' if precision == 'bf16' else 'lite'
+    if name not in _DEFAULT_LOGGED:
+        _DEFAULT_LOGGED.add(name)
+        LOGGER.info("default preset: %s (fast's network runs in %s on this CPU)", name,
+                    precision)
+    return name
+
+
+_DEFAULT_LOGGED: set[str] = set()
 
 
 def _load_model(config: RegistrationConfig, weights: str | Path | None, device: str):
@@ -181,7 +207,7 @@ class Registrar:
     def __init__(self, config: RegistrationConfig | None = None, *, device: str = 'auto',
                  weights: str | Path | None = None) -> None:
         self.config = config if config is not None else RegistrationConfig.preset(
-            default_preset())
+            default_preset(device))
         self.device = resolve_device(device)
         model = None
         if self.config.descriptor.kind == 'network':

@@ -21,7 +21,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from vrhcf_core.config import AcceptanceConfig, ConfigError, RegistrationConfig
 
 MODES = ('continuous', 'on_demand', 'calibrate')
-PRESET_CHOICES = ('auto', 'fast', 'outdoor', 'paper', 'handcrafted')
+PRESET_CHOICES = ('auto', 'fast', 'lite', 'outdoor', 'paper', 'handcrafted')
 DEVICES = ('auto', 'cpu', 'cuda')
 SIDES = ('source', 'target')
 ACCEPTANCE_FIELDS = ('min_inliers', 'min_inlier_ratio', 'min_confidence')
@@ -76,8 +76,10 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
               '~/register is called; calibrate: accumulate a robust average extrinsic.',
               choices=MODES),
     ParamSpec('preset', 'auto',
-              "Registration preset; 'auto' takes 'fast' when its trained weights are shipped, "
-              "else 'handcrafted'.", read_only=True, choices=PRESET_CHOICES),
+              "Registration preset; 'auto' takes 'fast' where its network runs in bf16 on this "
+              "CPU (measured) or on a GPU, 'lite' (its distilled network, a third of the cost) "
+              "where float32 is all the CPU runs fast, 'handcrafted' when no weights are "
+              "shipped.", read_only=True, choices=PRESET_CHOICES),
     ParamSpec('device', 'auto', 'Compute device for the descriptor network.', read_only=True,
               choices=DEVICES),
     ParamSpec('weights', '', 'Path to 3DCCN weights; empty = the weights shipped for the preset.',
@@ -415,11 +417,11 @@ def calibrator_kwargs(values: Mapping[str, Any]) -> dict[str, Any]:
     return {name: values[f'calibration.{name}'] for name in CALIBRATOR_FIELDS}
 
 
-def base_config(preset: str) -> tuple[str, Any]:
+def base_config(preset: str, device: str = 'auto') -> tuple[str, Any]:
     """(resolved preset name, its RegistrationConfig); 'auto' picks the shipped default."""
     from vrhcf_core.registrar import default_preset  # imports torch: only when the node starts
 
-    name = default_preset() if preset == 'auto' else preset
+    name = default_preset(device) if preset == 'auto' else preset
     return name, RegistrationConfig.preset(name)
 
 
@@ -470,7 +472,7 @@ def declare_all(node: Any) -> tuple[dict[str, Any], str, RegistrationConfig]:
     reason = validate(values)
     if reason:
         raise ValueError(reason)
-    preset, base = base_config(values['preset'])
+    preset, base = base_config(values['preset'], values['device'])
     values.update(declare(node, preprocess_specs('source', base.source_preprocess)
                           + preprocess_specs('target', base.target_preprocess)))
     reason = validate(values)

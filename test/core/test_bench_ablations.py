@@ -147,3 +147,23 @@ def test_plain_bench_has_no_straw_man_row():
         assert not (config.filtering.method == 'none' and config.pose.method == 'svd'), name
     no_filter = [c for c in configs.values() if c.filtering.method == 'none']
     assert no_filter and all(c.pose.method == 'ransac' for c in no_filter)
+
+
+def test_the_suite_ablates_fast_whatever_this_cpus_default(monkeypatch):
+    """Where float32 is all the CPU has the default is 'lite'; the table still takes components
+    out of 'fast' (its sphere row loads fast_sphere, which only fits fast's network) and lists
+    lite beside it."""
+    from vrhcf_core import kernels
+    from vrhcf_core.registrar import default_preset
+
+    kernels.reset()
+    monkeypatch.setenv('VRHCF_KERNELS', 'network=fp32')
+    try:
+        assert default_preset('cpu') == 'lite'
+        rows = bench.ablation_rows()
+        assert {row.config.name for row in rows} == {'fast'}
+        names = [name for name, _ in bench.bench_methods(quick=True)]
+        assert names[:2] == ['vrhcf:fast', 'vrhcf:lite']
+        assert all('lite' not in name for name in names if name.startswith('ablation'))
+    finally:
+        kernels.reset()

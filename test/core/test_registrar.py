@@ -165,7 +165,8 @@ def test_each_preset_judges_with_its_own_confidence_model_or_refuses(tmp_path, c
     from vrhcf_core.scoring import load_confidence_model
     from vrhcf_core.weights import save_weights
 
-    for name, own in (('fast', 'fast'), ('outdoor', 'fast'), ('handcrafted', 'handcrafted')):
+    for name, own in (('fast', 'fast'), ('lite', 'lite'), ('outdoor', 'fast'),
+                      ('handcrafted', 'handcrafted')):
         model = Registrar(RegistrationConfig.preset(name)).confidence_model
         shipped = load_confidence_model(confidence_model_path(own))
         assert model is not None and model.coef == shipped.coef, name

@@ -39,11 +39,24 @@ def _score(model, patches):
                                    patches.positions, patches.group)
 
 
-def test_fast_weights_are_shipped_and_the_default():
-    assert has_shipped_weights('fast')
-    assert default_preset() == 'fast'
+def test_fast_weights_are_shipped_and_the_default_follows_the_measured_precision(monkeypatch):
+    """The default is fast where its network's bf16 twin is taken, lite where float32 is (the
+    choice forced here as VRHCF_KERNELS does; unforced, it is this CPU's measurement)."""
+    from vrhcf_core import kernels
+
+    assert has_shipped_weights('fast') and has_shipped_weights('lite')
+    try:
+        for forced, expected in (('bf16', 'fast'), ('fp32', 'lite')):
+            kernels.reset()
+            monkeypatch.setenv('VRHCF_KERNELS', f'network={forced}')
+            assert default_preset('cpu') == expected, forced
+            assert Registrar(device='cpu').config.name == expected
+    finally:
+        kernels.reset()
+        monkeypatch.delenv('VRHCF_KERNELS')
     registrar = Registrar(device='cpu')
-    assert registrar.config.name == 'fast' and registrar.extractor.kind == 'network'
+    assert registrar.config.name == default_preset('cpu') in ('fast', 'lite')
+    assert registrar.extractor.kind == 'network'
     meta = load_weights(network_for(RegistrationConfig.preset('fast')),
                         shipped_weights_path('fast'))
     assert meta['trained_by'] == 'vrhcf train' and meta['preset'] == 'fast'

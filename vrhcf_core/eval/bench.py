@@ -31,12 +31,12 @@ from vrhcf_core.eval.baselines import make_method
 from vrhcf_core.eval.evaluation import PairRecord, evaluate_method, summarize_records, write_report
 from vrhcf_core.eval.pair_protocol import InMemoryPair
 from vrhcf_core.kernels import machine_record, machine_summary, source_commit
-from vrhcf_core.registrar import Registrar, default_preset
+from vrhcf_core.registrar import Registrar
 from vrhcf_core.weights import has_shipped_weights
 
 __all__ = ['AblationRow', 'SimulatedPair', 'ablation_markdown', 'ablation_rows',
-           'aggregate_ablations', 'bench_methods', 'make_suite', 'run_ablations', 'run_bench',
-           'suite_seed']
+           'aggregate_ablations', 'bench_base', 'bench_methods', 'make_suite', 'run_ablations',
+           'run_bench', 'suite_seed']
 
 LOGGER = logging.getLogger(__name__)
 SCENARIOS = ('kinect-sfm', 'kinect-lidar')
@@ -86,13 +86,21 @@ def make_suite(pairs_per_category: int, *, seed: int = SUITE_SEED,
     return suite
 
 
+def bench_base() -> str:
+    """The preset the suite's ablations take components out of: 'fast' (whatever this CPU's
+    default is, so the table means the same everywhere), 'handcrafted' without weights."""
+    return 'fast' if has_shipped_weights('fast') else 'handcrafted'
+
+
 def bench_methods(*, quick: bool, include_paper: bool = False) -> list[tuple[str, object]]:
     """(name, config-or-baseline-spec) in table order."""
-    base = default_preset()
+    base = bench_base()
     cfg = RegistrationConfig.preset(base)
     methods: list[tuple[str, object]] = []
     if base == 'fast':
         methods.append(('vrhcf:fast', cfg))
+        if has_shipped_weights('lite'):  # the default where float32 is the CPU's fast path
+            methods.append(('vrhcf:lite', RegistrationConfig.preset('lite')))
     methods.append(('vrhcf:handcrafted', RegistrationConfig.preset('handcrafted')))
     if include_paper:
         methods.append(('vrhcf:paper', RegistrationConfig.preset('paper')))
@@ -198,7 +206,7 @@ def ablation_rows(base: RegistrationConfig | None = None) -> list[AblationRow]:
       `paper` preset's depth (15 layers, chosen by `vrhcf bench --layer-sweep`), instead of
       this project's consensus extension (filtering.py).
     """
-    base = base if base is not None else RegistrationConfig.preset(default_preset())
+    base = base if base is not None else RegistrationConfig.preset(bench_base())
     network = base.descriptor.kind == 'network'
     paper_hcf = RegistrationConfig.preset('paper').filtering
     rows = [AblationRow('full', 'yes', 'yes', 'yes', 'yes', base)]
