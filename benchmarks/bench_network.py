@@ -132,16 +132,17 @@ def describe(name: str, model: CylindricalConvNet, timing: dict[str, float]) -> 
 
 
 def time_inference(args) -> int:
-    """ms per patch of the shipped fast network and its inference twins, and how far the twins'
-    descriptors are from the training network's (minimum cosine) on random sparse grids."""
+    """ms per patch of a preset's shipped network and its inference twins, and how far the
+    twins' descriptors are from the training network's (minimum cosine) on random sparse
+    grids."""
     from vrhcf_core import RegistrationConfig
     from vrhcf_core.inference import bf16_supported, fuse_for_inference
     from vrhcf_core.network import network_for
     from vrhcf_core.weights import load_weights, shipped_weights_path
 
-    config = RegistrationConfig.preset('fast')
+    config = RegistrationConfig.preset(args.preset)
     net = network_for(config)
-    load_weights(net, shipped_weights_path('fast'))
+    load_weights(net, shipped_weights_path(args.preset))
     net.eval()
     models = {'training net (fp32)': net, 'twin fp32': fuse_for_inference(net, 'fp32')}
     if bf16_supported():
@@ -424,8 +425,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--paper-patches', type=int, default=16,
                    help='patches for the slow paper-size net in batches of 8 (0: skip it)')
 
-    sub.add_parser('inference', parents=[timing],
-                   help="the fast preset's shipped network against its inference twins")
+    p = sub.add_parser('inference', parents=[timing],
+                       help="a preset's shipped network against its inference twins")
+    p.add_argument('--preset', default='fast', choices=('fast', 'lite'),
+                   help='whose shipped network (default fast)')
 
     p = sub.add_parser('int8', parents=[timing],
                        help='an int8 copy of the shipped fast network (post-training static '

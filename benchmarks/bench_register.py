@@ -106,6 +106,10 @@ def compare(args) -> int:
     dataset = ScanDataset(args.root, split=args.split, pairs_per_scan=args.pairs_per_scan,
                           seed=args.seed)
     overrides = RegistrationConfig.parse_overrides(args.overrides)
+    if args.preset == 'auto':  # what `vrhcf register` takes without --preset on this machine
+        from vrhcf_core.registrar import default_preset
+
+        args.preset = default_preset()
     config = RegistrationConfig.preset(args.preset).with_overrides(overrides)
     methods = {'vrhcf': Registrar(config),
                'fpfh-ransac': FpfhRansac()}
@@ -462,7 +466,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--split', default='heldout', choices=SPLITS)
     p.add_argument('--pairs-per-scan', type=int, default=3)
     p.add_argument('--seed', type=int, default=0)
-    p.add_argument('--preset', default='fast')
+    p.add_argument('--preset', default='auto',
+                   help="a preset, or 'auto': the one `vrhcf register` takes on this machine")
     p.add_argument('--threads', type=int, default=0,
                    help="torch threads (0 = torch's default, as `vrhcf register`)")
     p.add_argument('--set', action='append', default=[], metavar='STAGE.FIELD=VALUE',
