@@ -148,10 +148,13 @@ def machine_record() -> dict:
     return {'cpu': cpu_info(), 'kernels': [asdict(choice) for choice in choices()]}
 
 
+_CODE_DIRS = ('vrhcf_core', 'vrhcf_ros', 'msg_adapters', 'benchmarks', 'setup.py')
+
+
 def source_commit() -> str:
-    """The git commit of the vrhcf source that runs ('+dirty' when its tracked files differ
-    from it), or 'unknown' outside a git checkout (an installed copy): for reports that say
-    which code made them."""
+    """The git commit of the vrhcf source that runs ('+dirty' when the tracked files of its
+    packages differ from it; documents do not count), or 'unknown' outside a git checkout (an
+    installed copy): for reports that say which code made them."""
     import subprocess
 
     root = Path(__file__).resolve().parents[1]
@@ -161,8 +164,8 @@ def source_commit() -> str:
         head = subprocess.run(['git', '-C', str(root), 'rev-parse', 'HEAD'], check=True,
                               capture_output=True, text=True, timeout=10).stdout.strip()
         dirty = subprocess.run(['git', '-C', str(root), 'status', '--porcelain',
-                                '--untracked-files=no'], check=True, capture_output=True,
-                               text=True, timeout=10).stdout.strip()
+                                '--untracked-files=no', '--', *_CODE_DIRS], check=True,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return 'unknown'
     return head + ('+dirty' if dirty else '')
