@@ -423,7 +423,8 @@ _FAST = RegistrationConfig(
                           input_transform='sqrt', pooling='longitude'),
     matching=MatchingConfig(method='scg'),
     # Not the paper's HCF: its 3 layers, then this project's consensus extension (filtering.py),
-    # which beat the paper's G^L -> SVD at every L of the layer sweep on real and simulated pairs
+    # ahead of the paper's G^L -> SVD at every L of the layer sweep on simulated pairs, tied at
+    # L = 15 on the real training pairs, 4 points ahead in Table 5 (docs/results/, MODEL_CARD.md)
     filtering=FilterConfig(method='hcf', num_layers=3, keep_ratio=0.8, sigma_d_m=0.1),
     pose=PoseConfig(method='svd', icp_refine=True),
 )
