@@ -2,7 +2,7 @@
 LiDAR and a tilted side one."""
 import numpy as np
 
-from vrhcf_core.transforms import apply_transform, inverse_transform
+from vrhcf_core.transforms import apply_transform, inverse_transform, rotation_angle_deg
 
 
 def rotation(axis, angle_deg):
@@ -55,8 +55,7 @@ def rig(rng):
 
 def errors(T, T_true):
     delta = inverse_transform(T_true) @ T
-    angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-    return angle, np.linalg.norm(T[:3, 3] - T_true[:3, 3])
+    return rotation_angle_deg(delta[:3, :3]), np.linalg.norm(T[:3, 3] - T_true[:3, 3])
 
 
 def grid_street(spacing_m=0.4):
