@@ -246,9 +246,9 @@ def keypoints(args) -> int:
     torch.set_num_threads(args.threads)
     suites = {}
     if args.scans:
-        suites['real held-out'] = list(ScanDataset(args.scans, split='heldout',
-                                                   pairs_per_scan=args.pairs_per_scan,
-                                                   seed=args.seed))
+        suites[f'real {args.split}'] = list(ScanDataset(args.scans, split=args.split,
+                                                        pairs_per_scan=args.pairs_per_scan,
+                                                        seed=args.seed))
     if args.sim:
         suites['sim'] = list(datasets.ThreeDCSRDataset(args.sim))
     rows = []
@@ -486,7 +486,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--device', default='cpu')
 
     p = sub.add_parser('keypoints', help='RR against time per keypoint budget')
-    p.add_argument('--scans', default=None, help='folder of real scans (held-out split)')
+    p.add_argument('--scans', default=None, help='folder of real scans')
+    p.add_argument('--split', default='validation', choices=('validation', 'heldout'),
+                   help='which of their pairs: validation (for choosing a budget; the '
+                        'default) or the held-out scans (for reporting one)')
     p.add_argument('--pairs-per-scan', type=int, default=3)
     p.add_argument('--sim', default=None, help='3DCSR-style folder of simulated pairs')
     p.add_argument('--budgets', type=int, nargs='+', default=[750, 1000, 1500, 2000, 3000])
