@@ -129,8 +129,10 @@ def _choose_precision(net: CylindricalConvNet) -> str:
 
 
 def network_precision(net: CylindricalConvNet, precision: str = 'auto') -> str:
-    """The precision `fuse_for_inference(net, precision)` runs `net` in on the CPU: explicit
-    values as given, 'auto' as measured (bf16 only where its probe took it)."""
+    """The precision `fuse_for_inference(net, precision)` runs `net` (in eval mode) in on the
+    CPU: explicit values as given, 'auto' as measured (bf16 only where its probe took it)."""
+    if net.training:  # the probe's twin folds BatchNorm's running statistics
+        raise ValueError('network_precision: the network must be in eval mode (net.eval())')
     resolved = resolve_precision(precision)
     return _choose_precision(net) if precision == 'auto' else resolved
 

@@ -297,7 +297,8 @@ def choose(kernel: str, key: str, fast_path: str,
                 else:
                     path, reason = safe_path, 'not faster'
                 choice = KernelChoice(kernel, key, path, fast_path, fast_ms, fp32_ms, reason)
-                _write_cache(choice)
+                if not reason.startswith('probe failed'):  # a failure says nothing of the CPU
+                    _write_cache(choice)
         _CHOICES[key] = choice
         LOGGER.info('kernel %s', choice.describe())
         return choice

@@ -149,7 +149,7 @@ def default_preset(device: str = 'auto') -> str:
     from vrhcf_core.inference import network_precision
     from vrhcf_core.network import network_for
 
-    precision = network_precision(network_for(RegistrationConfig.preset('fast')))
+    precision = network_precision(network_for(RegistrationConfig.preset('fast')).eval())
     name = 'fast' if precision == 'bf16' else 'lite'
     if name not in _DEFAULT_LOGGED:
         _DEFAULT_LOGGED.add(name)

@@ -113,6 +113,43 @@ def test_the_disk_cache_is_keyed_by_machine_and_survives_the_process(monkeypatch
     assert kernels.choose('k', 'k/c', 'int8', _probe(1.0, 10.0)).path == 'int8'
 
 
+def test_a_failed_probe_falls_back_for_this_process_and_is_not_cached(monkeypatch, tmp_path):
+    cache = tmp_path / 'kernels.json'
+    monkeypatch.setenv('VRHCF_KERNEL_CACHE', str(cache))
+
+    def broken():
+        raise RuntimeError('a bug in the probe')
+
+    choice = kernels.choose('k', 'k/broken', 'int8', broken)
+    assert choice.path == 'fp32' and choice.reason.startswith('probe failed')
+    saved = json.loads(cache.read_text()) if cache.exists() else {}
+    assert 'k/broken' not in saved.get(kernels._machine_key(), {})
+    kernels.reset()  # a later process measures again
+    calls = []
+    assert kernels.choose('k', 'k/broken', 'int8', _probe(1.0, 10.0, calls=calls)).path == 'int8'
+    assert len(calls) == 1
+
+
+def test_the_default_preset_is_measured_on_the_eval_network(monkeypatch):
+    """Unforced, the default follows fast's own precision probe, and that probe runs (it needs
+    the network in eval mode; a failed one would silently mean float32 and 'lite')."""
+    from vrhcf_core.registrar import default_preset
+
+    monkeypatch.setenv('VRHCF_KERNEL_CACHE', 'off')
+    monkeypatch.delenv('VRHCF_KERNELS', raising=False)
+    kernels.reset()
+    try:
+        name = default_preset('cpu')
+        precision = inference.network_precision(
+            network_for(RegistrationConfig.preset('fast')).eval())
+        assert name == ('fast' if precision == 'bf16' else 'lite')
+        assert not [c for c in kernels.choices() if c.reason.startswith('probe failed')]
+        with pytest.raises(ValueError, match='eval mode'):
+            inference.network_precision(network_for(RegistrationConfig.preset('fast')))
+    finally:
+        kernels.reset()
+
+
 def test_cpu_info_names_the_machine():
     info = kernels.cpu_info()
     assert info['model'] and info['torch'] == torch.__version__
