@@ -5,7 +5,7 @@
 /**:
   ros__parameters:
     mode: continuous            # continuous | on_demand | calibrate
-    preset: auto                # auto (fast with shipped weights, else handcrafted) | fast | outdoor | paper | handcrafted
+    preset: auto                # auto (fast where bf16 runs or a GPU, lite on float32-only CPUs) | fast | lite | outdoor | paper | handcrafted
     device: auto                # auto | cpu | cuda
     weights: ""                 # empty: the weights shipped for the preset
     torch_threads: 1            # 0: torch default (one per core); 1 is faster on a shared CPU
