@@ -124,6 +124,10 @@ def test_info_names_the_cpu_the_kernels_and_times_them(tmp_path, capsys):
     assert chosen['sc2'] in ('int8', 'fp32') and chosen['network'] in ('bf16', 'fp32')
     assert report['registration']['pairs'] >= 1 and report['registration']['median_total_s'] > 0
     assert report['network']['chosen_precision'] == chosen['network']
+    from vrhcf_core.registrar import default_preset
+
+    assert report['preset'] == default_preset()
+    assert f"preset     {report['preset']} (this machine's default" in out
 
 
 def test_register_takes_config_file_and_set_overrides_and_records_them(pair_files, tmp_path,

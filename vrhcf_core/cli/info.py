@@ -121,6 +121,9 @@ def run(args: argparse.Namespace) -> int:
     _ = registrar.extractor.runner  # the network's kernel choices
     _sc2_path()
     print('kernels    ' + '\n           '.join(c.describe() for c in kernels.choices()))
+    print(f'preset     {preset} ' + ('(given)' if args.preset else
+                                    "(this machine's default: fast where its network's bf16 "
+                                    'twin is taken or on a GPU, else lite)'))
     report = {'cpu': info, 'preset': preset,
               'kernels': [c.__dict__ for c in kernels.choices()]}
     if args.seconds > 0:
