@@ -17,10 +17,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
-import json
 import logging
 import math
-from pathlib import Path
 import sys
 import time
 
@@ -28,9 +26,16 @@ import numpy as np
 
 from vrhcf_core.config import RegistrationConfig
 from vrhcf_core.eval.baselines import make_method
-from vrhcf_core.eval.evaluation import PairRecord, evaluate_method, summarize_records, write_report
+from vrhcf_core.eval.evaluation import (
+    PairRecord,
+    evaluate_method,
+    provenance,
+    save_report,
+    summarize_records,
+    write_report,
+)
 from vrhcf_core.eval.pair_protocol import InMemoryPair
-from vrhcf_core.kernels import machine_record, machine_summary, source_commit
+from vrhcf_core.kernels import machine_record
 from vrhcf_core.registrar import Registrar
 from vrhcf_core.weights import has_shipped_weights
 
@@ -324,11 +329,10 @@ def run_ablations(*, pairs_per_category: int, seeds: Sequence[int] = ABLATION_SE
     table = ablation_markdown(rows, aggregate, seeds=seeds, pairs=pairs,
                               title=f'vrhcf bench --ablations (base {rows[0].config.name}, '
                                     f'wall {wall:.0f} s)')
-    commit = source_commit()
-    table += ((f'\nCommand: `{command}`\n' if command else '') + f'\nCommit: {commit}\n'
-              + f'\nMachine: {machine_summary()}\n')
+    footer, made = provenance(command)
+    table += footer
     report = {
-        'command': command, 'commit': commit,
+        **made,
         'base_preset': rows[0].config.name, 'seeds': seeds,
         'suite_seeds': [suite_seed(s) for s in seeds], 'pairs_per_seed': pairs,
         'rows': [{k: v for k, v in asdict(row).items() if k != 'config'} for row in rows],
@@ -338,10 +342,5 @@ def run_ablations(*, pairs_per_category: int, seeds: Sequence[int] = ABLATION_SE
         'records': [asdict(r) for r in records], 'wall_time_s': wall,
         'machine': machine_record(),
     }
-    for path, text in ((output, json.dumps(report, indent=2, default=float) + '\n'),
-                       (markdown, table)):
-        if path:
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-            Path(path).write_text(text, encoding='utf-8')
-    print(table)
+    save_report(report, table, output=output, markdown=markdown)
     return report

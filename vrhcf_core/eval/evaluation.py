@@ -27,10 +27,10 @@ from vrhcf_core.eval.metrics import (
     rotation_error_deg,
     translation_error_m,
 )
-from vrhcf_core.kernels import machine_record, machine_summary
+from vrhcf_core.kernels import machine_record, machine_summary, source_commit
 
-__all__ = ['PairRecord', 'evaluate_method', 'markdown_table', 'plot_records',
-           'summarize_records', 'write_report']
+__all__ = ['PairRecord', 'evaluate_method', 'markdown_table', 'plot_records', 'provenance',
+           'save_report', 'summarize_records', 'write_report']
 
 LOGGER = logging.getLogger(__name__)
 IR_THRESHOLD_M = 0.1
@@ -248,6 +248,28 @@ def plot_records(records: Sequence[PairRecord], directory) -> list[Path]:
     return [cdf, bars, reliability]
 
 
+def provenance(command: str = '') -> tuple[str, dict]:
+    """What an archived report says of how it was made: the markdown footer (the command, the
+    source commit, the machine) and the command and commit as JSON fields."""
+    commit = source_commit()
+    footer = ((f'\nCommand: `{command}`\n' if command else '') + f'\nCommit: {commit}\n'
+              + f'\nMachine: {machine_summary()}\n')
+    return footer, {'command': command, 'commit': commit}
+
+
+def save_report(report: dict, table: str, *, output: str | None, markdown: str | None,
+                compact: bool = False) -> None:
+    """Write `report` as JSON to `output` (compact: no indentation) and `table` to `markdown`
+    (either may be None; folders are made), then print the table."""
+    json_text = (json.dumps(report, separators=(',', ':'), default=float) if compact
+                 else json.dumps(report, indent=2, default=float)) + '\n'
+    for path, text in ((output, json_text), (markdown, table)):
+        if path:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            Path(path).write_text(text, encoding='utf-8')
+    print(table)
+
+
 def write_report(records: Sequence[PairRecord], *, output: str | None = None,
                  markdown: str | None = None, plots: str | None = None,
                  title: str = '', extra: dict | None = None) -> dict:
@@ -256,14 +278,7 @@ def write_report(records: Sequence[PairRecord], *, output: str | None = None,
               'machine': machine_record(), **(extra or {})}
     # times mean little without the CPU they ran on: every table names it
     table = markdown_table(summary, title=title) + f'\nMachine: {machine_summary()}\n'
-    if output:
-        Path(output).parent.mkdir(parents=True, exist_ok=True)
-        Path(output).write_text(json.dumps(report, indent=2, default=float) + '\n',
-                                encoding='utf-8')
-    if markdown:
-        Path(markdown).parent.mkdir(parents=True, exist_ok=True)
-        Path(markdown).write_text(table, encoding='utf-8')
     if plots and records:
         plot_records(records, plots)
-    print(table)
+    save_report(report, table, output=output, markdown=markdown)
     return report

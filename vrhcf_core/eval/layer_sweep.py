@@ -25,17 +25,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-import json
 import logging
-from pathlib import Path
 import time
 
 import numpy as np
 
 from vrhcf_core.config import FilterConfig, PoseConfig, RegistrationConfig
+from vrhcf_core.eval.evaluation import provenance, save_report
 from vrhcf_core.eval.metrics import inlier_ratio, pair_record
 from vrhcf_core.filtering import filter_from_config, hierarchical_layers
-from vrhcf_core.kernels import machine_record, machine_summary, source_commit
+from vrhcf_core.kernels import machine_record
 from vrhcf_core.pose import ransac_pose, weighted_svd
 from vrhcf_core.transforms import apply_transform, random_transform
 
@@ -293,11 +292,10 @@ def run_layer_sweep(*, synthetic_seeds: Sequence[int] = (0, 1, 2),
                  if not r['category'].startswith(('synthetic', 'real'))]
     summary = {**summarize_sweep(simulated), **summarize_sweep(results)}
     wall = time.perf_counter() - start
-    commit = source_commit()
-    table = (sweep_markdown(summary, title=f'vrhcf bench --layer-sweep (wall {wall:.0f} s)')
-             + (f'\nCommand: `{command}`\n' if command else '')
-             + f'\nCommit: {commit}\n\nMachine: {machine_summary()}\n')
-    report = {'command': command, 'commit': commit, 'layers': layers,
+    footer, made = provenance(command)
+    table = sweep_markdown(summary, title=f'vrhcf bench --layer-sweep (wall {wall:.0f} s)')
+    table += footer
+    report = {**made, 'layers': layers,
               'keep_ratio': config.filtering.keep_ratio,
               'correspondence_preset': correspondence_preset,
               'synthetic_seeds': [int(s) for s in synthetic_seeds],
@@ -306,10 +304,5 @@ def run_layer_sweep(*, synthetic_seeds: Sequence[int] = (0, 1, 2),
               'scan_pairs': scan_pairs if scans_root else 0,
               'summary': summary, 'cases': results, 'wall_time_s': wall,
               'machine': machine_record()}
-    for path, text in ((output, json.dumps(report, separators=(',', ':'), default=float) + '\n'),
-                       (markdown, table)):
-        if path:
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-            Path(path).write_text(text, encoding='utf-8')
-    print(table)
+    save_report(report, table, output=output, markdown=markdown, compact=True)
     return report
