@@ -373,20 +373,21 @@ class Registrar:
             timings['refine'] = timings.get('refine', 0.0) + time.perf_counter() - start
 
         start = time.perf_counter()
-        # the rival (a filter run: torch) in the helper thread, the rest (KD-tree searches) here.
-        # On half the threads, as the sides: a second OpenMP team of the caller's size spins on
-        # its cores after each operation and slowed this thread's own filtering by half. An
-        # error here wins; the rival never runs on behind the caller.
-        evidence, second_inliers = self._helper.beside(
-            side_threads(),
-            lambda: self._second_hypothesis_inliers(T, corr_source, corr_target),
+        # the rival (a filter run: torch) here on all the caller's threads, the evidence (numpy
+        # and KD-tree searches, no torch) in the helper thread. The rival is the longer of the
+        # two (a second HCF run over the correspondences T leaves): on two threads it took 0.020
+        # against 0.027 s on one at the median of held-out real pairs (AVX2), the same count.
+        # An error here wins; the evidence never runs on behind the caller.
+        second_inliers, evidence = self._helper.beside(
+            1,
             lambda: compute_evidence(
                 T, corr_source, corr_target, source_keypoints=source_kp,
                 target_keypoints=target_kp, source_sample=source_sample,
                 target_sample=target_sample, target_tree=target_tree,
                 inlier_threshold_m=cfg.pose.inlier_threshold_m,
                 overlap_threshold_m=cfg.acceptance.overlap_threshold_m, second_inliers=0,
-                rng=rng))
+                rng=rng),
+            lambda: self._second_hypothesis_inliers(T, corr_source, corr_target))
         evidence = replace(evidence, second_inliers=second_inliers)
         confidence = (self.confidence_model.predict(evidence.features())
                       if self.confidence_model is not None else 0.0)
