@@ -33,6 +33,37 @@ def test_verdict_figures_count_accepted_right_and_wrong_results():
     assert o['brier'] == pytest.approx(brier)
 
 
+def test_a_pair_that_cannot_be_built_is_in_no_figure_and_is_counted():
+    """A scan pair whose generator reaches no pair in its overlap range is the dataset's
+    failure: no method ran on it, so it is no failed registration; a registration error is."""
+    from vrhcf_core.eval.evaluation import evaluate_method
+
+    class Pair:
+        def __init__(self, name, fail_load):
+            self.name, self.category, self.fail_load = name, 'scans/lidar', fail_load
+            self.T_target_source = np.eye(4)
+
+        def load(self):
+            if self.fail_load:
+                raise RuntimeError('no lidar pair with overlap in [0.2, 0.7] after 30 attempts')
+            return np.zeros((10, 3), np.float32), np.zeros((10, 3), np.float32)
+
+    class Method:
+        def register(self, source, target):
+            raise ValueError('too few points')
+
+    records = evaluate_method(Method(), [Pair('a', True), Pair('b', False)], method_name='m',
+                              progress=False)
+    assert [r.built for r in records] == [False, True]
+    o = summarize_records(records)['m']['overall']
+    assert o['pairs'] == 1 and o['not_built'] == 1 and o['errors'] == 1 and o['RR'] == 0.0
+    right = record('m', 'scans/lidar', 1.0, 0.1)
+    o = summarize_records([records[0], right])['m']['overall']
+    assert o['pairs'] == 1 and o['RR'] == 1.0 and o['not_built'] == 1
+    assert 'not built' in markdown_table(summarize_records(records))
+    assert 'not built' not in markdown_table(summarize_records([right]))
+
+
 def test_summary_follows_the_paper_definitions():
     records = [record('a', 'x/easy', 1.0, 0.1), record('a', 'x/easy', 20.0, 0.1, mir=0.01),
                record('a', 'x/hard', 3.0, 0.5, ir=0.0), record('a', 'x/hard', 5.0, 0.2, ir=1.0)]

@@ -57,6 +57,7 @@ class PairRecord:
     te_before_m: float = math.inf
     success_before: bool = False
     confidence: float = 0.0  # the method's calibrated probability that the pose is right
+    built: bool = True  # False: the pair itself could not be made (no method ran on it)
 
 
 def _record(method_name: str, pair, result, T_gt: np.ndarray, elapsed: float) -> PairRecord:
@@ -86,8 +87,11 @@ def _record(method_name: str, pair, result, T_gt: np.ndarray, elapsed: float) ->
 
 def evaluate_method(method, pairs: Sequence, *, method_name: str,
                     progress: bool = True) -> list[PairRecord]:
-    """Run `method.register` on every pair; a pair that fails to load or register is a failure
-    record (with its error), never an abort of the whole evaluation."""
+    """Run `method.register` on every pair; a pair that fails to register is a failure record
+    (with its error), never an abort of the whole evaluation. A pair that cannot be made or
+    loaded (a scan pair generator that reaches no pair in its overlap range, a broken file) is
+    recorded with ``built=False``: no method ran on it, so `summarize_records` leaves it out of
+    every figure and counts it as not built."""
     from tqdm import tqdm
 
     records = []
@@ -96,6 +100,14 @@ def evaluate_method(method, pairs: Sequence, *, method_name: str,
         start = time.perf_counter()
         try:
             source, target = pair.load()
+        except (ValueError, RuntimeError) as exc:  # the dataset's failure, not the method's
+            LOGGER.warning('pair %s not built, left out of %s\'s figures: %s', pair.name,
+                           method_name, exc)
+            records.append(PairRecord(method_name, pair.name, pair.category, math.inf, math.inf,
+                                      False, 0.0, 0.0, False, 0, 0.0, 0.0,
+                                      time.perf_counter() - start, error=str(exc), built=False))
+            continue
+        try:
             result = method.register(source, target)
         except (ValueError, RuntimeError) as exc:
             LOGGER.warning('%s on %s failed: %s', method_name, pair.name, exc)
@@ -109,6 +121,8 @@ def evaluate_method(method, pairs: Sequence, *, method_name: str,
 
 
 def _stats(records: Sequence[PairRecord]) -> dict:
+    not_built = [r for r in records if not r.built]
+    records = [r for r in records if r.built]
     n = len(records)
     ok = [r for r in records if r.success]
     ok_before = [r for r in records if r.success_before]
@@ -131,6 +145,7 @@ def _stats(records: Sequence[PairRecord]) -> dict:
         'time_total_median_s': float(np.median([r.time_total_s for r in records])) if n
         else float('nan'),
         'errors': sum(1 for r in records if r.error),
+        'not_built': len(not_built),  # pairs that could not be made: in no figure above
         # the verdict: accepted results that are right, as a share of the right ones (the
         # issue's '>= 0.9 x RR'), and wrong results accepted, as a share of all pairs
         'accepted': mean([float(r.converged) for r in records]),
@@ -189,6 +204,11 @@ def markdown_table(summary: dict, *, title: str = '') -> str:
         lines.append(f'| {method} | {_fmt(o["time_feature_s"], digits=3)} | '
                      f'{_fmt(o["time_pose_s"], digits=3)} | {_fmt(o["time_total_s"], digits=3)} '
                      f'| {_fmt(o["time_total_median_s"], digits=3)} |')
+    unbuilt = {method: per['overall'].get('not_built', 0) for method, per in summary.items()}
+    if any(unbuilt.values()):
+        lines += ['', 'Pairs not built (the generator reached no pair in its overlap range, or '
+                  'a file did not load), left out of every figure above: ' +
+                  ', '.join(f'{method} {count}' for method, count in unbuilt.items()) + '.']
     return '\n'.join(lines).strip() + '\n'
 
 
@@ -202,6 +222,7 @@ def plot_records(records: Sequence[PairRecord], directory) -> list[Path]:
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
+    records = [r for r in records if r.built]  # as every figure: pairs that were made
     methods = list(dict.fromkeys(r.method for r in records))
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for ax, key, limit, unit, threshold in ((axes[0], 're_deg', 30.0, 'deg', 15.0),
