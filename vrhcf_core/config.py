@@ -436,7 +436,8 @@ def scaled(config: RegistrationConfig, factor: float, *, name: str) -> Registrat
     The descriptor sees a patch as counts on a spherical grid scaled to its radius, normalized
     by the mass of each ball (MSN), so a scene `factor` times larger sampled `factor` times
     coarser gives the network the same grids: the same weights serve it. The confidence
-    model's signals are relative to the thresholds, so they carry over too.
+    model's signals are relative to the thresholds, so the weights' model serves it until the
+    scaled preset has one of its own (`outdoor` has: its scenes differ from rooms).
     """
     _check(math.isfinite(factor) and factor > 0.0, 'factor', f'must be > 0, got {factor}')
 
@@ -502,8 +503,9 @@ PRESETS: dict[str, RegistrationConfig] = {
         voxel_grid=replace(_FAST.voxel_grid, normalization='sphere'),
         descriptor=DescriptorConfig(kind='handcrafted'),
     ),
-    # Street scale (LiDAR-LiDAR, camera-LiDAR at 1-100 m): `fast` with every length x5, the
-    # same weights and confidence model (`scaled`): 0.25 m voxels, 1.75 m patches, keypoints
+    # Street scale (LiDAR-LiDAR, camera-LiDAR at 1-100 m): `fast` with every length x5 and the
+    # same weights (`scaled`), its own confidence model fitted on street-scale real pairs
+    # (vrhcf_core/weights/outdoor_confidence.json): 0.25 m voxels, 1.75 m patches, keypoints
     # 0.6 m apart, 0.5 m inlier threshold; at most 2000 keypoints: on the real_lidar scans made
     # pairs of themselves (30) RR and accepted results were those of 3000 in 0.6x the time.
     'outdoor': scaled(_FAST, 5.0, name='outdoor').with_stage(keypoints={'num_keypoints': 2000}),

@@ -181,16 +181,18 @@ def _load_model(config: RegistrationConfig, weights: str | Path | None, device: 
 
 
 def _load_confidence(config: RegistrationConfig) -> ConfidenceModel | None:
-    """The configured confidence model, else the one shipped for the weights' preset (a
-    preset made with `config.scaled` keeps its weights' model: its evidence is relative to its
-    scaled thresholds); None when there is none: the preset refuses to judge and every result
-    is rejected, since a model calibrated on other weights' evidence would not be calibrated."""
+    """The configured confidence model, else the one shipped for the preset, else the one
+    shipped for its weights' preset (a preset made with `config.scaled` judges with its weights'
+    model until it has its own: its evidence is relative to its scaled thresholds); None when
+    there is none: the preset refuses to judge and every result is rejected, since a model
+    calibrated on other weights' evidence would not be calibrated."""
     if config.acceptance.confidence_model:
         return load_confidence_model(config.acceptance.confidence_model)
-    preset = config.weights_preset or config.name
-    path = confidence_model_path(preset)
-    if path.is_file():
-        return load_confidence_model(path)
+    for preset in dict.fromkeys(p for p in (config.name, config.weights_preset) if p):
+        path = confidence_model_path(preset)
+        if path.is_file():
+            return load_confidence_model(path)
+    path = confidence_model_path(config.weights_preset or config.name)
     LOGGER.warning('no confidence model for preset %r (%s is not shipped): every result is '
                    'rejected until one is fitted with `vrhcf fit-confidence --preset %s` or '
                    'given as acceptance.confidence_model', config.name, path.name, config.name)

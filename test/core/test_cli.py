@@ -205,3 +205,36 @@ def test_fit_confidence_records_the_command_that_reproduces_its_file(tmp_path, m
     monkeypatch.delenv('VRHCF_KERNELS', raising=False)
     assert main([*argv, '--output', str(second), '--report', str(tmp_path / 'report2')]) == 0
     assert second.read_bytes() == first.read_bytes()
+
+
+def test_fit_confidence_real_pairs_keep_the_scale_and_variants_asked_for(tmp_path):
+    """`--real-scale street` (the `outdoor` preset's model) keeps only street-scale scans,
+    `room` only the others; `--real-variants` picks the pair kinds; the command records both."""
+    import argparse
+
+    from vrhcf_core.cli.fit_confidence import _command, _real_pairs, add_arguments
+    from vrhcf_core.eval.scans import STREET_SCALE, length_scale
+    from vrhcf_core.registrar import synthetic_room_pair
+
+    room = synthetic_room_pair(seed=0)[0].astype(np.float32)
+    np.save(tmp_path / 'room.npy', room)
+    np.save(tmp_path / 'street.npy', room * 8.0)  # a 30 m scene
+    assert length_scale(room) == 1.0 and length_scale(room * 8.0) == STREET_SCALE
+
+    def names(scale, variants='density,rig'):
+        return sorted(p.name for p in _real_pairs(str(tmp_path), split='train', pairs_per_scan=1,
+                                                  seed=0, overlap=(0.1, 0.6),
+                                                  variants=variants, scale=scale))
+
+    assert names('street') == ['street/density/0', 'street/rig/0']
+    assert names('room') == ['room/density/0', 'room/rig/0']
+    assert names('all', 'sfm') == ['room/sfm/0', 'street/sfm/0']
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(['--preset', 'outdoor', '--sim-pairs', '0', '--real', str(tmp_path),
+                              '--real-variants', 'density,rig', '--real-scale', 'street',
+                              '--heldout-real', '2'])
+    assert ('--real SCANS --real-seeds 3 --real-variants density,rig --real-scale street '
+            '--heldout-real 2') in _command(args)
+    args = parser.parse_args(['--real', str(tmp_path)])  # defaults: recorded as before
+    assert '--real-variants' not in _command(args) and '--real-scale' not in _command(args)

@@ -156,20 +156,23 @@ def test_network_preset_runs_with_explicit_weights(tmp_path):
 
 
 def test_each_preset_judges_with_its_own_confidence_model_or_refuses(tmp_path, caplog):
-    """fast, outdoor (scaled from fast, its weights) and handcrafted read their weights'
-    shipped model; paper has none shipped: it refuses to judge (every result rejected, the
-    reason named) rather than borrow fast's, calibrated on other evidence."""
+    """fast, lite, outdoor (scaled from fast, fitted on street-scale evidence) and handcrafted
+    read their own shipped model, not their weights' (outdoor's is not fast's); paper has none
+    shipped: it refuses to judge (every result rejected, the reason named) rather than borrow
+    fast's, calibrated on other evidence."""
     import torch
 
     from vrhcf_core.network import network_for
     from vrhcf_core.scoring import load_confidence_model
     from vrhcf_core.weights import save_weights
 
-    for name, own in (('fast', 'fast'), ('lite', 'lite'), ('outdoor', 'fast'),
+    for name, own in (('fast', 'fast'), ('lite', 'lite'), ('outdoor', 'outdoor'),
                       ('handcrafted', 'handcrafted')):
         model = Registrar(RegistrationConfig.preset(name)).confidence_model
         shipped = load_confidence_model(confidence_model_path(own))
         assert model is not None and model.coef == shipped.coef, name
+    assert (load_confidence_model(confidence_model_path('outdoor')).coef
+            != load_confidence_model(confidence_model_path('fast')).coef)
     paper = RegistrationConfig.preset('paper')
     assert not confidence_model_path('paper').exists()
     torch.manual_seed(0)

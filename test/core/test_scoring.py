@@ -179,12 +179,16 @@ def test_confidence_model_json_roundtrip_and_validation():
         ConfidenceModel.from_json(json.dumps({'features': ['margin']}))
 
 
-def test_shipped_fast_confidence_model_structure_and_provenance():
-    """vrhcf_core/weights/fast_confidence.json: every feature the registrar computes with a
-    usable standardization, provenance fields that agree with each other, a fit better than the
-    constant base-rate predictor, and the figures MODEL_CARD.md quotes from it."""
-    path = confidence_model_path('fast')
-    assert path.name == 'fast_confidence.json' and path.parent.name == 'weights'
+@pytest.mark.parametrize('preset, weights', [('fast', 'fast'), ('lite', 'lite'),
+                                             ('handcrafted', 'handcrafted'),
+                                             ('outdoor', 'fast')])
+def test_shipped_confidence_models_structure_and_provenance(preset, weights):
+    """vrhcf_core/weights/<preset>_confidence.json: every feature the registrar computes with a
+    usable standardization, provenance fields that agree with each other (the command that
+    writes the file, the weights it judged), a fit better than the constant base-rate predictor,
+    held-out calibration figures, and the figures MODEL_CARD.md quotes from it."""
+    path = confidence_model_path(preset)
+    assert path.name == f'{preset}_confidence.json' and path.parent.name == 'weights'
     text = path.read_text(encoding='utf-8')
     data = json.loads(text)
     model = ConfidenceModel.from_json(text)
@@ -192,8 +196,9 @@ def test_shipped_fast_confidence_model_structure_and_provenance():
     assert all(math.isfinite(v) for v in (*model.mean, *model.coef, model.intercept))
     assert all(math.isfinite(s) and s > 0.0 for s in model.scale)
     provenance, fit = data['provenance'], data['provenance']['fit']
-    assert provenance['command'].startswith('vrhcf fit-confidence --preset fast ')
-    assert provenance['weights'] == 'shipped fast'
+    assert provenance['command'].startswith(f'vrhcf fit-confidence --preset {preset} ')
+    assert ' --kernels ' in provenance['command']  # the paths that reproduce the file
+    assert provenance['weights'] == f'shipped {weights}'
     assert isinstance(provenance['pairs'], int) and provenance['pairs'] == fit['pairs'] >= 100
     rate = provenance['success_rate']
     assert rate == fit['success_rate'] and 0.0 < rate < 1.0
@@ -204,6 +209,14 @@ def test_shipped_fast_confidence_model_structure_and_provenance():
     entropy = -(rate * math.log(rate) + (1.0 - rate) * math.log(1.0 - rate))
     assert 0.0 < fit['log_loss'] < entropy
     assert 0.0 <= fit['ece'] < 0.1
+    held = [provenance[k] for k in ('heldout', 'heldout_real') if k in provenance]
+    assert held, 'no held-out calibration recorded'
+    for figures in held:
+        assert figures['pairs'] >= 20 and 0.0 <= figures['brier'] < 0.25
+        assert [o['min_confidence'] for o in figures['operating']] == [0.3, 0.4, 0.5, 0.6, 0.7,
+                                                                       0.8, 0.9]
+    if preset not in ('fast', 'outdoor'):
+        return
     card = (path.parent / 'MODEL_CARD.md').read_text(encoding='utf-8')
     assert f'{provenance["pairs"]} registrations' in card
     assert (f'success rate {100 * rate:.1f} %, Brier {fit["brier"]:.3f}, '

@@ -322,13 +322,13 @@ def test_runtime_files_cover_what_the_code_reads():
     for name in RegistrationConfig.preset_names():
         config = RegistrationConfig.preset(name)
         preset = config.weights_preset or name
-        candidates = [confidence_model_path(preset)]
+        candidates = [confidence_model_path(name), confidence_model_path(preset)]
         if config.descriptor.kind == 'network':
             candidates.append(shipped_weights_path(preset))
         read |= {p.resolve().relative_to(packages_parent).as_posix()
                  for p in candidates if p.is_file()}
-    assert {'vrhcf_core/weights/fast.safetensors',
-            'vrhcf_core/weights/fast_confidence.json'} <= read
+    assert {'vrhcf_core/weights/fast.safetensors', 'vrhcf_core/weights/fast_confidence.json',
+            'vrhcf_core/weights/outdoor_confidence.json'} <= read
     assert read <= package_files
 
 

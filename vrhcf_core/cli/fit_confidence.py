@@ -44,6 +44,7 @@ from vrhcf_core.eval.confidence_fit import (
     summarize_calibration,
 )
 from vrhcf_core.eval.datasets import ThreeDCSRDataset
+from vrhcf_core.eval.scans import ALL_VARIANTS, STREET_SCALE, VARIANTS
 from vrhcf_core.kernels import cpu_info
 from vrhcf_core.registrar import Registrar
 from vrhcf_core.scoring import confidence_model_path
@@ -52,6 +53,7 @@ __all__ = ['add_arguments', 'run']
 
 CALIBRATION_SEED = 700_000  # rooms 700000+: disjoint from training (1000+), val (900000+), bench
 SCENARIOS = ('kinect-lidar', 'kinect-sfm')
+REAL_SCALES = ('all', 'room', 'street')
 
 
 def add_arguments(parser) -> None:
@@ -80,6 +82,16 @@ def add_arguments(parser) -> None:
                         help='folder of real scans: adds their training-split derived pairs')
     parser.add_argument('--real-seeds', type=int, default=3,
                         help='derived pairs per training scan and variant')
+    parser.add_argument('--real-variants', default=','.join(VARIANTS),
+                        help='comma-separated scan-pair variants of the real pairs (of '
+                             f'{",".join(ALL_VARIANTS)}; rig: a side LiDAR against the roof scan)')
+    parser.add_argument('--real-scale', choices=REAL_SCALES, default='all',
+                        help='which real scans: all, room-sized ones only, or street-scale ones '
+                             'only (the `outdoor` preset; vrhcf_core/eval/scans.py length_scale)')
+    parser.add_argument('--heldout-real', type=int, default=0, metavar='PAIRS',
+                        help='also register PAIRS pairs per held-out scan and variant of --real '
+                             "(same variants and scale) and report the fitted model's "
+                             'calibration on them')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--l2', type=float, default=1.0, help='L2 penalty of the logistic fit')
     parser.add_argument('--output', default=None,
@@ -148,6 +160,12 @@ def _command(args) -> str:
         parts.append(f'--sim-pairs {args.sim_pairs} --seed {args.seed}')
     if args.real:
         parts.append(f'--real SCANS --real-seeds {args.real_seeds}')
+        if args.real_variants != ','.join(VARIANTS):
+            parts.append(f'--real-variants {args.real_variants}')
+        if args.real_scale != 'all':
+            parts.append(f'--real-scale {args.real_scale}')
+        if args.heldout_real:
+            parts.append(f'--heldout-real {args.heldout_real}')
     parts.append(f'--overlap {args.overlap[0]:g} {args.overlap[1]:g} --l2 {args.l2:g}')
     if args.heldout_simulate is not None:
         parts.append(f'--heldout-simulate {args.heldout_simulate} '
@@ -155,13 +173,19 @@ def _command(args) -> str:
     return ' '.join(parts)
 
 
-def _real_pairs(root: str, *, pairs_per_scan: int, seed: int,
-                overlap: tuple[float, float]) -> list:
-    """Pairs derived from the training split of the scans (never the held-out scans)."""
-    from vrhcf_core.eval.scans import ScanDataset
+def _real_pairs(root: str, *, split: str, pairs_per_scan: int, seed: int,
+                overlap: tuple[float, float], variants: str, scale: str) -> list:
+    """Pairs derived from the `split` scans ('train' for the fit: never the held-out scans;
+    'heldout' for the held-out report), of `variants`, of the scans at `scale` only."""
+    from vrhcf_core.eval.scans import ScanDataset, length_scale, load_scan
 
-    return list(ScanDataset(root, split='train', pairs_per_scan=pairs_per_scan,
-                            seed=CALIBRATION_SEED + seed, overlap=overlap))
+    dataset = ScanDataset(root, split=split, variants=variants.split(','),
+                          pairs_per_scan=pairs_per_scan, seed=CALIBRATION_SEED + seed,
+                          overlap=overlap)
+    if scale == 'all':
+        return list(dataset)
+    street = {path: length_scale(load_scan(path)) == STREET_SCALE for path in dataset.scans}
+    return [pair for pair in dataset if street[pair.path] == (scale == 'street')]
 
 
 def run(args) -> int:
@@ -183,8 +207,10 @@ def run(args) -> int:
         pairs = [pair for root in sim_roots for pair in ThreeDCSRDataset(root)]
     else:
         pairs = _sim_pairs(args.sim_pairs, seed=args.seed, overlap=tuple(args.overlap))
-    real = (_real_pairs(args.real, pairs_per_scan=args.real_seeds, seed=args.seed,
-                        overlap=tuple(args.overlap)) if args.real else [])
+    real = (_real_pairs(args.real, split='train', pairs_per_scan=args.real_seeds,
+                        seed=args.seed, overlap=tuple(args.overlap),
+                        variants=args.real_variants, scale=args.real_scale)
+            if args.real else [])
     pairs += real
     print(f'fit-confidence: registering {len(pairs)} pairs with {args.preset!r}',
           file=sys.stderr)
@@ -192,8 +218,10 @@ def run(args) -> int:
     if sim_roots:
         data = {'simulated': [Path(root).name for root in sim_roots],
                 'simulated_seed': args.simulate}
-    else:
+    elif args.sim_pairs > 0:
         data = {'calibration_rooms': f'{CALIBRATION_SEED + 1000 * args.seed}+'}
+    else:  # real pairs only (the street-scale presets: no simulated street)
+        data = {}
     provenance = {
         'command': _command(args),
         'weights': args.weights or f'shipped {config.weights_preset or config.name}',
@@ -214,6 +242,21 @@ def run(args) -> int:
     calibration = summarize_calibration(predicted, success)
     table = operating_table(predicted, success)
     heldout = {}
+    if args.heldout_real and args.real:
+        held_pairs = _real_pairs(args.real, split='heldout', pairs_per_scan=args.heldout_real,
+                                 seed=args.seed, overlap=tuple(args.overlap),
+                                 variants=args.real_variants, scale=args.real_scale)
+        held = collect_samples(registrar, held_pairs)
+        held_predicted = predict(model, held)
+        held_success = np.array([s.success for s in held])
+        (report / 'heldout_real_samples.json').write_text(json.dumps(
+            [{'pair': s.pair, 'category': s.category, 'success': s.success,
+              'confidence': float(p), 'features': s.features}
+             for s, p in zip(held, held_predicted)], indent=1), encoding='utf-8')
+        heldout['heldout_real'] = {
+            'scans': sorted({pair.name.split('/')[0] for pair in held_pairs}),
+            **summarize_calibration(held_predicted, held_success),
+            'operating': operating_table(held_predicted, held_success)}
     if args.heldout_simulate is not None:
         roots = _simulated_roots(report / 'heldout', seed=args.heldout_simulate,
                                  pairs=args.heldout_pairs, overlap=tuple(args.overlap))
@@ -224,9 +267,9 @@ def run(args) -> int:
             [{'pair': s.pair, 'category': s.category, 'success': s.success,
               'confidence': float(p), 'features': s.features}
              for s, p in zip(held, held_predicted)], indent=1), encoding='utf-8')
-        heldout = {'heldout': {'simulated_seed': args.heldout_simulate,
-                               **summarize_calibration(held_predicted, held_success),
-                               'operating': operating_table(held_predicted, held_success)}}
+        heldout['heldout'] = {'simulated_seed': args.heldout_simulate,
+                              **summarize_calibration(held_predicted, held_success),
+                              'operating': operating_table(held_predicted, held_success)}
     # no wall time in the model: the file is reproduced bit for bit by its command
     model = replace(model, provenance={**provenance, 'fit': calibration, **heldout})
     output = Path(args.output) if args.output else confidence_model_path(args.preset)
