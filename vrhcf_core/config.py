@@ -512,7 +512,11 @@ PRESETS: dict[str, RegistrationConfig] = {
     # `fast` with a network a third of the cost on a CPU without bf16 / AMX units: 3D channels
     # 1-4-8-16, 2D 16-16, trained by distillation from `fast`'s weights on `fast`'s data
     # (`vrhcf train --preset lite --distill-from vrhcf_core/weights/fast.safetensors`,
-    # MODEL_CARD.md); its own weights and confidence model
+    # MODEL_CARD.md); its own weights and confidence model. Keypoints 0.14 m apart (fast:
+    # 0.12), about 0.7x as many: on the validation split (107 pairs) RR 49.5 % at 0.12 and at
+    # 0.14 (47.7 / 48.6 / 47.7 % at 0.13 / 0.15 / 0.16), and on an AVX2 CPU a registration takes
+    # 0.77x the time (docs/performance.md)
     'lite': replace(_FAST, name='lite',
+                    keypoints=replace(_FAST.keypoints, spacing_m=0.14),
                     network=replace(_FAST.network, channels_3d=(4, 8, 16), channels_2d=(16, 16))),
 }
