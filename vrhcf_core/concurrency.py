@@ -4,9 +4,10 @@ the two sides' network batches shared between those threads.
 `Registrar.register` describes the target in the helper thread while the caller's thread
 describes the source (`HelperThread.beside`), each side on half the caller's torch threads
 (`side_threads`, `with_threads`), their network batches going to whichever thread is free
-(`SharedBatches`); `Registrar.register_features` scores the pose (numpy, KD-trees) in the helper thread
-while the caller's thread computes the rival pose (torch, all the caller's threads). None of this changes a result: each side draws from
-its own random stream and a batch is the same computation whichever thread runs it.
+(`SharedBatches`); `Registrar.register_features` scores the pose (numpy, KD-trees) in the
+helper thread while the caller's thread computes the rival pose (torch, all the caller's
+threads). None of this changes a result: each side draws from its own random stream and a batch
+is the same computation whichever thread runs it.
 """
 from __future__ import annotations
 

@@ -101,7 +101,7 @@ def evaluate_method(method, pairs: Sequence, *, method_name: str,
         try:
             source, target = pair.load()
         except (ValueError, RuntimeError) as exc:  # the dataset's failure, not the method's
-            LOGGER.warning('pair %s not built, left out of %s\'s figures: %s', pair.name,
+            LOGGER.warning("pair %s not built, left out of %s's figures: %s", pair.name,
                            method_name, exc)
             records.append(PairRecord(method_name, pair.name, pair.category, math.inf, math.inf,
                                       False, 0.0, 0.0, False, 0, 0.0, 0.0,
