@@ -91,11 +91,16 @@ class KeypointConfig:
     method: str = 'fps'  # 'fps' | 'random'
     spacing_m: float = 0.0
     min_keypoints: int = 64
+    # > 0: points within this distance of the cloud's largest plane (a street's road) are no
+    # keypoint candidates (`keypoints.keypoints_from_config`); 0: every point is one
+    ground_band_m: float = 0.0
 
     def __post_init__(self) -> None:
         _check(self.num_keypoints >= 3, 'num_keypoints', f'must be >= 3, got {self.num_keypoints}')
         _choice(self.method, 'keypoints.method', KEYPOINT_METHODS)
         _check(self.spacing_m >= 0.0, 'spacing_m', f'must be >= 0, got {self.spacing_m}')
+        _check(math.isfinite(self.ground_band_m) and self.ground_band_m >= 0.0, 'ground_band_m',
+               f'must be finite and >= 0, got {self.ground_band_m}')
         _check(3 <= self.min_keypoints <= self.num_keypoints, 'min_keypoints',
                f'must be in [3, num_keypoints={self.num_keypoints}], got {self.min_keypoints}')
 
@@ -508,7 +513,10 @@ PRESETS: dict[str, RegistrationConfig] = {
     # (vrhcf_core/weights/outdoor_confidence.json): 0.25 m voxels, 1.75 m patches, keypoints
     # 0.6 m apart, 0.5 m inlier threshold; at most 2000 keypoints: on the real_lidar scans made
     # pairs of themselves (30) RR and accepted results were those of 3000 in 0.6x the time.
-    'outdoor': scaled(_FAST, 5.0, name='outdoor').with_stage(keypoints={'num_keypoints': 2000}),
+    # Keypoints off the road (`keypoints.ground_band_m` 0.3 m): on the street-scale validation
+    # pairs (45) RR 68.9 % against 66.7 % with the road in (0.6 m: 66.7 %, 1.0 m: 51.1 %).
+    'outdoor': scaled(_FAST, 5.0, name='outdoor').with_stage(
+        keypoints={'num_keypoints': 2000, 'ground_band_m': 0.3}),
     # `fast` with a network a third of the cost on a CPU without bf16 / AMX units: 3D channels
     # 1-4-8-16, 2D 16-16, trained by distillation from `fast`'s weights on `fast`'s data
     # (`vrhcf train --preset lite --distill-from vrhcf_core/weights/fast.safetensors`,

@@ -13,7 +13,8 @@ import numpy as np
 from vrhcf_core.config import KEYPOINT_METHODS, KeypointConfig
 from vrhcf_core.preprocess import InputError, RngLike, as_generator, occupied_voxels
 
-__all__ = ['KEYPOINT_METHODS', 'keypoint_count', 'keypoints_from_config', 'sample_keypoints']
+__all__ = ['KEYPOINT_METHODS', 'keypoint_count', 'keypoints_from_config', 'off_ground',
+           'sample_keypoints']
 
 
 def _kdline_height(num_points: int) -> int:
@@ -95,9 +96,36 @@ def keypoint_count(points: np.ndarray, *, num_keypoints: int, spacing_m: float =
     return int(np.clip(occupied, min_keypoints, num_keypoints))
 
 
+def off_ground(points: np.ndarray, band_m: float) -> np.ndarray:
+    """(N,) bool: the points farther than `band_m` from the largest plane of `points` (N, 3)
+    (`ground.fit_plane`, RANSAC with a fixed seed: a street scan's road); all True when no plane
+    has enough support."""
+    from vrhcf_core.ground import fit_plane
+
+    plane = fit_plane(points, distance_threshold_m=band_m, rng=np.random.default_rng(0))
+    if plane is None:
+        return np.ones(len(points), dtype=bool)
+    return np.abs(np.asarray(points, np.float64) @ plane.normal + plane.offset) > band_m
+
+
 def keypoints_from_config(points: np.ndarray, keypoints: KeypointConfig, *,
                           rng: RngLike = None) -> np.ndarray:
-    """`sample_keypoints` of `keypoint_count` keypoints with the options of `keypoints`."""
-    count = keypoint_count(points, num_keypoints=keypoints.num_keypoints,
+    """`sample_keypoints` of `keypoint_count` keypoints with the options of `keypoints`;
+    indices into `points`.
+
+    With `keypoints.ground_band_m` > 0 the keypoints are drawn from the points off the largest
+    plane (`off_ground`), counted by the spacing rule over those points, unless fewer than
+    `min_keypoints` remain. On a street scan most points are road, whose patches all look alike;
+    a fixed keypoint budget spread over the road left too few keypoints on the structures
+    (walls, poles, cars) both sensors see: on Pandar64 street pairs 10-17 % of one side's
+    keypoints had a partner within 0.5 m under the truth (MODEL_CARD.md, outdoor section)."""
+    index = None
+    candidates = points
+    if keypoints.ground_band_m > 0.0 and len(points) > 0:
+        kept = np.flatnonzero(off_ground(points, keypoints.ground_band_m))
+        if len(kept) >= keypoints.min_keypoints:
+            index, candidates = kept, points[kept]
+    count = keypoint_count(candidates, num_keypoints=keypoints.num_keypoints,
                            spacing_m=keypoints.spacing_m, min_keypoints=keypoints.min_keypoints)
-    return sample_keypoints(points, count, method=keypoints.method, rng=rng)
+    chosen = sample_keypoints(candidates, count, method=keypoints.method, rng=rng)
+    return chosen if index is None else index[chosen]

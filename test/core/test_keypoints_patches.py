@@ -223,3 +223,33 @@ def test_patch_set_of_no_centers_is_empty():
                                   num_points=4)
     assert patch_set.num_patches == 0 and patch_set.points.shape == (0, 3)
     assert patch_set.segment_sum(patch_set.weights).shape == (0,)
+
+
+def test_keypoints_off_the_ground_leave_the_road_to_the_patches():
+    """`keypoints.ground_band_m` > 0: no keypoint within the band of the largest plane (a road,
+    tilted as a sensor sees it), the same spacing rule over the structures; a cloud that is all
+    plane keeps its keypoints rather than losing them all."""
+    from dataclasses import replace
+
+    from vrhcf_core.keypoints import off_ground
+    from vrhcf_core.transforms import apply_transform, random_transform
+
+    rng = np.random.default_rng(3)
+    road = np.c_[rng.uniform(-40, 40, (40_000, 2)), rng.normal(0.0, 0.02, 40_000)]
+    boxes = [np.c_[rng.uniform(x, x + 2, (800, 2)), rng.uniform(0.5, 3.0, 800)]
+             for x in (-30, -10, 5, 25)]
+    scene = np.concatenate([road, *boxes])
+    T = random_transform(rng, max_angle_deg=180.0, max_translation_m=5.0)
+    cloud = apply_transform(scene, T).astype(np.float32)
+    height = scene[:, 2]  # in the road's own frame
+    assert off_ground(cloud, 0.3).sum() == (height > 0.3).sum()
+    config = KeypointConfig(num_keypoints=500, spacing_m=1.0, min_keypoints=16)
+    everywhere = keypoints_from_config(cloud, config, rng=0)
+    assert (height[everywhere] < 0.3).mean() > 0.8  # the road takes most of a fixed budget
+    kept = keypoints_from_config(cloud, replace(config, ground_band_m=0.3), rng=0)
+    assert len(kept) > 16 and np.all(height[kept] > 0.3)
+    flat = apply_transform(road, T).astype(np.float32)
+    assert len(keypoints_from_config(flat, replace(config, ground_band_m=0.3), rng=0)) == len(
+        keypoints_from_config(flat, config, rng=0))
+    with pytest.raises(Exception, match='ground_band_m'):
+        KeypointConfig(ground_band_m=-1.0)

@@ -255,7 +255,8 @@ def test_scaled_multiplies_every_length_and_nothing_else():
     assert big.keypoints.num_keypoints == fast.keypoints.num_keypoints
     outdoor = RegistrationConfig.preset('outdoor')
     assert replace(outdoor, keypoints=big.keypoints) == scaled(fast, 5.0, name='outdoor')
-    assert outdoor.keypoints.num_keypoints == 2000
+    assert outdoor.keypoints.num_keypoints == 2000 and outdoor.keypoints.ground_band_m == 0.3
+    assert fast.keypoints.ground_band_m == 0.0  # indoors the largest plane may be a wall
     with pytest.raises(ConfigError, match='factor'):
         scaled(fast, 0.0, name='x')
 
