@@ -522,8 +522,8 @@ PRESETS: dict[str, RegistrationConfig] = {
     # (`vrhcf train --preset lite --distill-from vrhcf_core/weights/fast.safetensors`,
     # MODEL_CARD.md); its own weights and confidence model. Keypoints 0.14 m apart (fast:
     # 0.12), about 0.7x as many: on the validation split (107 pairs) RR 49.5 % at 0.12 and at
-    # 0.14 (47.7 / 48.6 / 47.7 % at 0.13 / 0.15 / 0.16), and on an AVX2 CPU a registration takes
-    # 0.77x the time (docs/performance.md)
+    # 0.14 (47.7 / 48.6 / 47.7 % at 0.13 / 0.15 / 0.16); on AVX2 (limited) the median
+    # registration took 0.16-0.19 s against 0.20 s at 0.12 (docs/performance.md)
     'lite': replace(_FAST, name='lite',
                     keypoints=replace(_FAST.keypoints, spacing_m=0.14),
                     network=replace(_FAST.network, channels_3d=(4, 8, 16), channels_2d=(16, 16))),
