@@ -188,6 +188,25 @@ def _real_pairs(root: str, *, split: str, pairs_per_scan: int, seed: int,
     return [pair for pair in dataset if street[pair.path] == (scale == 'street')]
 
 
+def _write_samples(path: Path, samples: list, predicted: np.ndarray) -> None:
+    """Every registration's pair, category, outcome, predicted confidence and features."""
+    path.write_text(json.dumps(
+        [{'pair': s.pair, 'category': s.category, 'success': s.success,
+          'confidence': float(p), 'features': s.features}
+         for s, p in zip(samples, predicted)], indent=1), encoding='utf-8')
+
+
+def _heldout_figures(registrar, model, pairs: list, samples_path: Path) -> dict:
+    """The fitted `model`'s calibration and operating table on `pairs`, which no fit or choice
+    read (their samples written to `samples_path`)."""
+    held = collect_samples(registrar, pairs)
+    predicted = predict(model, held)
+    success = np.array([s.success for s in held])
+    _write_samples(samples_path, held, predicted)
+    return {**summarize_calibration(predicted, success),
+            'operating': operating_table(predicted, success)}
+
+
 def run(args) -> int:
     start = time.perf_counter()
     if args.kernels:
@@ -246,30 +265,18 @@ def run(args) -> int:
         held_pairs = _real_pairs(args.real, split='heldout', pairs_per_scan=args.heldout_real,
                                  seed=args.seed, overlap=tuple(args.overlap),
                                  variants=args.real_variants, scale=args.real_scale)
-        held = collect_samples(registrar, held_pairs)
-        held_predicted = predict(model, held)
-        held_success = np.array([s.success for s in held])
-        (report / 'heldout_real_samples.json').write_text(json.dumps(
-            [{'pair': s.pair, 'category': s.category, 'success': s.success,
-              'confidence': float(p), 'features': s.features}
-             for s, p in zip(held, held_predicted)], indent=1), encoding='utf-8')
         heldout['heldout_real'] = {
             'scans': sorted({pair.name.split('/')[0] for pair in held_pairs}),
-            **summarize_calibration(held_predicted, held_success),
-            'operating': operating_table(held_predicted, held_success)}
+            **_heldout_figures(registrar, model, held_pairs,
+                               report / 'heldout_real_samples.json')}
     if args.heldout_simulate is not None:
         roots = _simulated_roots(report / 'heldout', seed=args.heldout_simulate,
                                  pairs=args.heldout_pairs, overlap=tuple(args.overlap))
-        held = collect_samples(registrar, [p for root in roots for p in ThreeDCSRDataset(root)])
-        held_predicted = predict(model, held)
-        held_success = np.array([s.success for s in held])
-        (report / 'heldout_samples.json').write_text(json.dumps(
-            [{'pair': s.pair, 'category': s.category, 'success': s.success,
-              'confidence': float(p), 'features': s.features}
-             for s, p in zip(held, held_predicted)], indent=1), encoding='utf-8')
-        heldout['heldout'] = {'simulated_seed': args.heldout_simulate,
-                              **summarize_calibration(held_predicted, held_success),
-                              'operating': operating_table(held_predicted, held_success)}
+        heldout['heldout'] = {
+            'simulated_seed': args.heldout_simulate,
+            **_heldout_figures(registrar, model,
+                               [p for root in roots for p in ThreeDCSRDataset(root)],
+                               report / 'heldout_samples.json')}
     # no wall time in the model: the file is reproduced bit for bit by its command
     model = replace(model, provenance={**provenance, 'fit': calibration, **heldout})
     output = Path(args.output) if args.output else confidence_model_path(args.preset)
@@ -283,10 +290,7 @@ def run(args) -> int:
         if sel.sum() >= 5:
             groups[prefix] = (predicted[sel], success[sel])
     plot_reliability(groups, report / 'reliability.png')
-    (report / 'samples.json').write_text(json.dumps(
-        [{'pair': s.pair, 'category': s.category, 'success': s.success,
-          'confidence': float(p), 'features': s.features}
-         for s, p in zip(samples, predicted)], indent=1), encoding='utf-8')
+    _write_samples(report / 'samples.json', samples, predicted)
     summary = {'model': str(output), 'wall_time_s': round(time.perf_counter() - start, 1),
                'calibration': calibration,
                'reliability': reliability_table(predicted, success), 'operating': table}
