@@ -206,3 +206,18 @@ def test_rig_pair_is_a_tilted_sparse_side_lidar_with_the_extrinsic_as_ground_tru
     assert gap.min(axis=1).max() < 1e-3
     again = make_rig_pair(street, name='street', index=0, overlap=(0.02, 0.6))
     assert np.array_equal(again.target, pair.target)
+    # the side returns from the road lie on it (tangent surfels, the default); discs facing
+    # the side sensor put them centimetres to decimetres off it, a bias no calibration removes
+    assert meta['rig_surfels'] == 'tangent'
+    facing = make_rig_pair(street, name='street', index=0, overlap=(0.02, 0.6),
+                           surfels='facing')
+    assert facing.meta['rig_tilt_deg'] == meta['rig_tilt_deg']  # the same rig drawn
+    offsets = {}
+    for name, rig in (('tangent', pair), ('facing', facing)):
+        back = apply_transform(rig.target.astype(np.float64), T_roof_side)
+        road = (np.abs(back[:, 1]) < 8.0) & (np.abs(back[:, 1] - 6.0) > 1.0) & (back[:, 2] < -1.3)
+        assert road.sum() > 1000
+        offsets[name] = np.median(np.abs(back[road, 2] + 1.8))
+    assert offsets['tangent'] < 0.02 < 0.1 < offsets['facing']
+    with pytest.raises(ValueError, match='surfels'):
+        make_rig_pair(street, name='street', surfels='round')

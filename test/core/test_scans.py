@@ -19,7 +19,7 @@ from vrhcf_core.eval.scans import (
     scan_split,
 )
 from vrhcf_core.sim.overlap import measure_overlap
-from vrhcf_core.sim.sensors import SpinningLidar
+from vrhcf_core.sim.sensors import TANGENT_REACH, SpinningLidar
 from vrhcf_core.transforms import apply_transform
 
 # The shared real scans (real_scans/ and kinect_pcl/ beside the repository, or
@@ -91,6 +91,34 @@ def test_rescan_points_occludes_what_is_behind(room):
     assert np.all(scan.part_index >= len(far))  # every return is the near plate
     assert np.allclose(np.linalg.norm(scan.points, axis=1),
                        np.linalg.norm(np.concatenate([far, near])[scan.part_index], axis=1))
+
+
+def test_rescan_points_tangent_surfels_put_returns_on_the_surface():
+    # a road sampled every 0.1 m, seen by a tilted sensor 1.5 m above it: a disc facing the
+    # sensor returns at the sampled point's range on a beam that meets the road obliquely, so
+    # off the road; a disc in the road's tangent plane returns where the beam meets the road
+    grid = np.stack(np.meshgrid(np.arange(-15.0, 15.0, 0.1), np.arange(-15.0, 15.0, 0.1)),
+                    -1).reshape(-1, 2)
+    road = np.c_[grid, np.zeros(len(grid))]
+    normals = np.tile([0.0, 0.0, 1.0], (len(road), 1))
+    T = np.eye(4)
+    c, s = np.cos(np.radians(40.0)), np.sin(np.radians(40.0))
+    T[:3, :3] = [[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]  # spin axis tilted 40 deg
+    T[:3, 3] = [0.0, 0.0, 1.5]
+    lidar = SpinningLidar.preset('vlp16', noise=False)
+    facing = lidar.rescan_points(road, T, 0, surfel_radius_m=0.08)
+    tangent = lidar.rescan_points(road, T, 0, surfel_radius_m=0.08, normals=normals)
+    height = {name: np.abs(apply_transform(scan.points.astype(np.float64), T)[:, 2])
+              for name, scan in (('facing', facing), ('tangent', tangent))}
+    assert len(tangent.points) > 0.8 * len(facing.points) > 500
+    assert np.percentile(height['facing'], 90) > 0.02  # centimetres off the road
+    assert height['tangent'].max() < 1e-3  # on it
+    # every tangent return lies within reach of the point it names
+    world = apply_transform(tangent.points.astype(np.float64), T)
+    assert np.linalg.norm(world - road[tangent.part_index], axis=1).max() <= \
+        TANGENT_REACH * 0.08 + 1e-4
+    with pytest.raises(ValueError, match='normals'):
+        lidar.rescan_points(road, T, 0, normals=normals[:10])
 
 
 def test_split_find_scans_and_dataset(tmp_path, room):

@@ -37,7 +37,8 @@ __all__ = ['calibrate_rig_pair', 'main']
 def calibrate_rig_pair(method, scan: np.ndarray, *, name: str, index: int, samples: int,
                        sweeps: int = 1, sweep_voxel_m: float = RIG_SWEEP_VOXEL_M,
                        min_samples: int | None = None,
-                       overlap: tuple[float, float] = RIG_OVERLAP) -> dict:
+                       overlap: tuple[float, float] = RIG_OVERLAP,
+                       surfels: str = 'tangent') -> dict:
     """Calibrate one rig (`make_rig_pair(scan, name=name, index=index)`) from `samples`
     registrations by `method` (anything with `register(source, target)`, as `make_method`
     builds); returns a record: the averaged estimate's errors, the accepted samples and each
@@ -49,7 +50,7 @@ def calibrate_rig_pair(method, scan: np.ndarray, *, name: str, index: int, sampl
     for sweep_set in range(samples):
         pair = make_rig_pair(scan, name=name, index=index, sweeps=sweeps,
                              sweep_voxel_m=sweep_voxel_m, sweep_set=sweep_set,
-                             overlap=overlap)
+                             overlap=overlap, surfels=surfels)
         T_true = pair.T_target_source
         result = method.register(pair.source, pair.target)
         T = np.asarray(result.transformation, dtype=np.float64)
@@ -81,6 +82,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--sweeps', type=int, default=1,
                         help='side sweeps accumulated per registration (calibrate_sweeps)')
     parser.add_argument('--sweep-voxel', type=float, default=RIG_SWEEP_VOXEL_M)
+    parser.add_argument('--surfels', default='tangent', choices=('tangent', 'facing'),
+                        help="the side sensor's virtual returns: on the roof scan's tangent "
+                             "planes, or on discs facing it (the generator before)")
     parser.add_argument('--method', default='vrhcf:outdoor,pose.structure_refine=True')
     parser.add_argument('--device', default='auto')
     parser.add_argument('--seed', type=int, default=0)
@@ -98,7 +102,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for index in range(args.pairs_per_scan):
             record = calibrate_rig_pair(method, scan, name=path.stem, index=index,
                                         samples=args.samples, sweeps=args.sweeps,
-                                        sweep_voxel_m=args.sweep_voxel)
+                                        sweep_voxel_m=args.sweep_voxel,
+                                        surfels=args.surfels)
             records.append(record)
             samples = ' '.join(f"{s['re_deg']:.2f}/{100 * s['te_m']:.1f}"
                                + ('' if s['accepted'] else '(r)') for s in record['per_sample'])
@@ -106,12 +111,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"{100 * record['te_m']:.1f} cm from {record['accepted']} accepted "
                   f"(converged {record['converged']}); samples deg/cm {samples}", flush=True)
     within = sum(r['re_deg'] <= 1.0 and r['te_m'] <= 0.05 for r in records)
-    print(f'{args.method}, {args.samples} samples of {args.sweeps} sweep(s): {within} / '
-          f'{len(records)} rigs within 1 deg and 5 cm')
+    print(f'{args.method}, {args.samples} samples of {args.sweeps} sweep(s), {args.surfels} '
+          f'surfels: {within} / {len(records)} rigs within 1 deg and 5 cm')
     print(f'Machine: {machine_summary()}')
     if args.output:
         with open(args.output, 'w') as handle:
             json.dump({'method': args.method, 'samples': args.samples, 'sweeps': args.sweeps,
+                       'surfels': args.surfels,
                        'records': records, 'machine': machine_summary()}, handle, indent=1)
     return 0
 

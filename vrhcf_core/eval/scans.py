@@ -505,7 +505,8 @@ def make_scan_pair(scan: np.ndarray, *, name: str, variant: str, index: int = 0,
 def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
                   overlap: tuple[float, float] = RIG_OVERLAP, max_attempts: int = 30,
                   scale: float | None = None, sweeps: int = 1,
-                  sweep_voxel_m: float = RIG_SWEEP_VOXEL_M, sweep_set: int = 0) -> ScanPair:
+                  sweep_voxel_m: float = RIG_SWEEP_VOXEL_M, sweep_set: int = 0,
+                  surfels: str = 'tangent') -> ScanPair:
     """A multi-LiDAR rig pair from one real roof LiDAR scan (N, 3, metres, in the roof
     sensor's frame, z up): source the roof scan within 20-40 m, target what a sparse side LiDAR
     (16 or 32 rings, its spin axis tilted 35-55 deg sideways, mounted 0.6-1.0 m to the side and
@@ -520,7 +521,16 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
     own range noise. The rig (mount, sensor, crop) is the one drawn for sweeps=1, so pairs of
     one index differ only in the sweeps; meta['rig_sweeps'] holds N. `sweep_set` k > 0: another
     N sweeps of the same rig, all at random phases, independent of set 0 and of each other
-    (the consecutive registrations of calibrate mode, `vrhcf_core/eval/rig_calibration.py`)."""
+    (the consecutive registrations of calibrate mode, `vrhcf_core/eval/rig_calibration.py`).
+
+    `surfels` 'tangent': each roof point is a disc in its tangent plane (normal from its
+    neighbours within 2 surfel radii), so the side returns lie on the roof scan's surfaces, as
+    a real side sensor's lie on the world's; 'facing' (the generator before): discs facing the
+    side sensor, which put its returns up to a surfel radius (0.05-0.19 m) off the surface
+    where its beams meet it obliquely, in a pattern fixed by the mount, an error no
+    calibration can remove (`SpinningLidar.rescan_points`)."""
+    if surfels not in ('tangent', 'facing'):
+        raise ValueError(f"surfels must be 'tangent' or 'facing', got {surfels!r}")
     if sweeps < 1:
         raise ValueError(f'sweeps must be >= 1, got {sweeps}')
     if sweep_set < 0:
@@ -531,6 +541,7 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
     rng = _pair_rng(name, 'rig', index, seed)
     up = np.array([0.0, 0.0, 1.0])
     surfel = scale * _surfel_radius(scan / scale)
+    normals = _surface_normals(scan, radius_m=6.0 * surfel) if surfels == 'tangent' else None
     measured = []
     for attempt in range(max_attempts):
         reach_m = float(rng.uniform(20.0, 40.0))
@@ -552,7 +563,10 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
                                      max_range_m=reach_m)
         T_roof_side = np.eye(4)
         T_roof_side[:3, :3], T_roof_side[:3, 3] = R, position
-        target = lidar.rescan_points(scan, T_roof_side, rng, surfel_radius_m=surfel).points
+        # the re-scan's noise from a stream of its own: the rigs drawn do not depend on it
+        scan_rng = np.random.default_rng(int(rng.integers(2 ** 63)))
+        target = lidar.rescan_points(scan, T_roof_side, scan_rng, surfel_radius_m=surfel,
+                                     normals=normals).points
         target = target.astype(np.float64)
         if len(source) < 300 or len(target) < 300:
             continue
@@ -568,12 +582,13 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
                 target = _accumulated_sweeps(scan, lidar, T_roof_side,
                                              target if sweep_set == 0 else None, sweeps=sweeps,
                                              voxel_size_m=sweep_voxel_m, surfel_radius_m=surfel,
-                                             rng=sweep_rng)
+                                             normals=normals, rng=sweep_rng)
             meta = {'scan': name, 'variant': 'rig', 'index': int(index), 'seed': int(seed),
                     'split': scan_split(name), 'attempt': attempt,
                     'overlap_range': list(overlap), 'rig_reach_m': reach_m,
                     'rig_side_rings': rings, 'rig_tilt_deg': tilt_deg,
                     'rig_side_position_m': position.tolist(), 'rig_surfel_radius_m': surfel,
+                    'rig_surfels': surfels,
                     'rig_sweeps': int(sweeps), 'rig_sweep_set': int(sweep_set),
                     'rig_sweep_voxel_m': float(sweep_voxel_m) if sweeps > 1 else None,
                     **result.as_meta(), 'num_source': int(len(source)),
@@ -585,9 +600,31 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
                        f'after {max_attempts} attempts (measured {measured})')
 
 
+def _surface_normals(points: np.ndarray, *, radius_m: float, max_nn: int = 30) -> np.ndarray:
+    """Unit normals (N, 3) of the surfaces a scan samples, zero where its neighbourhood (up to
+    `max_nn` points within `radius_m`) is no surface: fewer than 5 points, a line (a single
+    ring of a sparse LiDAR scan: middle spread under a tenth of the largest) or a volume
+    (vegetation: least spread over a third of the middle)."""
+    tree = cKDTree(points)
+    distance, index = tree.query(points, k=min(max_nn, len(points)), distance_upper_bound=radius_m)
+    valid = np.isfinite(distance)  # (N, k)
+    neighbours = points[np.where(valid, index, 0)]  # (N, k, 3)
+    count = valid.sum(axis=1)
+    weight = valid[..., None].astype(np.float64)
+    mean = (neighbours * weight).sum(axis=1) / np.maximum(count, 1)[:, None]
+    centred = (neighbours - mean[:, None, :]) * weight
+    values, vectors = np.linalg.eigh(np.einsum('nki,nkj->nij', centred, centred))
+    normals = vectors[:, :, 0]
+    surface = (count >= 5) & (values[:, 1] >= 0.1 * values[:, 2]) & (
+        values[:, 0] <= (1.0 / 3.0) * values[:, 1])
+    normals[~surface] = 0.0
+    return normals
+
+
 def _accumulated_sweeps(scan: np.ndarray, lidar: SpinningLidar, T_roof_side: np.ndarray,
                         first: np.ndarray | None, *, sweeps: int, voxel_size_m: float,
-                        surfel_radius_m: float, rng: np.random.Generator) -> np.ndarray:
+                        surfel_radius_m: float, rng: np.random.Generator,
+                        normals: np.ndarray | None = None) -> np.ndarray:
     """`first` (the rig's sweep; None: none) and more sweeps from the same mount, `sweeps` in
     all, each at a random firing-azimuth phase, accumulated on a `voxel_size_m` grid: (M, 3)
     float64; a single sweep is returned as it is (no grid)."""
@@ -596,8 +633,8 @@ def _accumulated_sweeps(scan: np.ndarray, lidar: SpinningLidar, T_roof_side: np.
     while len(clouds) < sweeps:
         phase = float(rng.uniform(0.0, lidar.azimuth_step_deg))
         sweep = replace(lidar, ring_azimuth_offsets_deg=(phase,) * lidar.num_rings)
-        clouds.append(sweep.rescan_points(scan, T_roof_side, rng,
-                                          surfel_radius_m=surfel_radius_m).points)
+        clouds.append(sweep.rescan_points(scan, T_roof_side, rng, surfel_radius_m=surfel_radius_m,
+                                          normals=normals).points)
     if len(clouds) == 1:
         return np.asarray(clouds[0], dtype=np.float64)
     for cloud in clouds:

@@ -25,6 +25,12 @@ _OUTDOOR_RGB = np.array([235, 240, 250], dtype=np.float32)  # what the colour ca
 _LIGHT_DIR = np.array([0.3, 0.2, -0.93]) / np.linalg.norm([0.3, 0.2, -0.93])
 
 
+# How far (in surfel radii) from its point a beam's hit on the point's tangent plane may lie
+# (`SpinningLidar.rescan_points` with normals): a beam meeting a road at 6 deg runs ten times
+# its offset on the disc along the road; `make_rig_pair` fits its normals over six radii.
+TANGENT_REACH = 6.0
+
+
 def _as_generator(rng: np.random.Generator | int | None) -> np.random.Generator:
     if isinstance(rng, np.random.Generator):
         return rng
@@ -373,7 +379,8 @@ class SpinningLidar:
 
     def rescan_points(self, points: np.ndarray, T_world_lidar: np.ndarray,
                       rng: np.random.Generator | int | None = None, *,
-                      surfel_radius_m: float = 0.02) -> LidarScan:
+                      surfel_radius_m: float = 0.02,
+                      normals: np.ndarray | None = None) -> LidarScan:
         """Re-scan a point cloud (N, 3, world frame) as this LiDAR at `T_world_lidar` would.
 
         Each point stands for a disc of `surfel_radius_m` facing the sensor (a surface from the
@@ -382,12 +389,27 @@ class SpinningLidar:
         beam's range noise, exactly on the beam. Range limits, the random dropout and the
         firing order are those of `capture`; grazing dropout needs normals and is not applied.
         part_index is the index of the returning point in `points`.
+
+        `normals` (N, 3, world frame, unit; zero where unknown): a beam that hits a point's disc
+        returns where it meets that point's tangent plane, so the returns lie on the surface
+        the points sample, as a real sensor's do (the facing disc alone puts a return up to
+        its radius off the surface where the beam meets it obliquely, a road seen from a low
+        mount, in a pattern the mount fixes). Which beams hit which point is the facing discs'
+        (the coverage does not change); a beam whose plane hit lies more than `TANGENT_REACH`
+        disc radii from the point, or that runs within 1 deg of the plane, returns nothing.
+        Points with a zero normal keep the facing disc's range.
         """
         rng = _as_generator(rng)
         if surfel_radius_m <= 0.0:
             raise ValueError(f'surfel_radius_m must be > 0, got {surfel_radius_m}')
         T = np.asarray(T_world_lidar, dtype=np.float64)
         local = (np.asarray(points, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]  # (N, 3)
+        if normals is not None:
+            normals = np.asarray(normals, dtype=np.float64)
+            if normals.shape != local.shape:
+                raise ValueError(f'normals must have shape {local.shape}, got {normals.shape}')
+            normals = normals @ T[:3, :3]  # (N, 3) in the sensor frame
+        every = local  # (N, 3), the points all, in the sensor frame
         distance = np.linalg.norm(local, axis=1)
         ok = (distance >= max(self.min_range_m, 1e-6)) & (distance <= self.max_range_m)
         index = np.flatnonzero(ok)
@@ -423,11 +445,15 @@ class SpinningLidar:
         keep = np.ones(len(beam), dtype=bool)
         keep[1:] = beam[1:] != beam[:-1]  # the nearest disc per beam
         beam, owner = beam[keep], owner[keep]
+        hit = distance[owner]  # (B,) the facing disc's range
+        if normals is not None:  # where the beam meets the point's tangent plane instead
+            beam, owner, hit = self._tangent_hits(beam, owner, every[index[owner]],
+                                                  normals[index[owner]], surfel_radius_m)
         beam_ring = (beam % self.num_rings).astype(np.uint16)
         az = (beam // self.num_rings) * step + self.ring_azimuth_offsets_rad[beam_ring]
         el = rings[beam_ring]
         dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
-        value = distance[owner]
+        value = hit
         valid = np.ones(len(beam), dtype=bool)
         if self.noise:
             value = value + rng.standard_normal(len(value)) * self.range_noise_m
@@ -439,6 +465,29 @@ class SpinningLidar:
                          ring=beam_ring[valid], time_offset_s=time_offset[valid].astype(
                              np.float32), part_index=index[owner[valid]].astype(np.int32),
                          T_world_lidar=T.copy())
+
+    def _beam_directions(self, beam: np.ndarray) -> np.ndarray:
+        """Unit directions (B, 3), sensor frame, of beams numbered as `rescan_points` does."""
+        ring = beam % self.num_rings
+        az = (beam // self.num_rings) * (2.0 * np.pi / self.num_azimuths) + \
+            self.ring_azimuth_offsets_rad[ring]
+        el = np.radians(np.asarray(self.ring_elevations_deg))[ring]
+        return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+
+    def _tangent_hits(self, beam: np.ndarray, owner: np.ndarray, p: np.ndarray, n: np.ndarray,
+                      radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The hits (beam, owner) of `rescan_points` kept on their point's tangent plane and
+        the range of each there; `p`, `n` (B, 3): each hit's point and its normal, in the
+        sensor frame."""
+        d = self._beam_directions(beam)  # (B, 3)
+        facing = np.einsum('ij,ij->i', n, d)  # cos of the beam's angle to the normal
+        known = np.einsum('ij,ij->i', n, n) > 0.5
+        t = np.linalg.norm(p, axis=1)  # the facing disc's range where no normal is known
+        oblique = known & (np.abs(facing) >= math.sin(math.radians(1.0)))
+        t[oblique] = np.einsum('ij,ij->i', n[oblique], p[oblique]) / facing[oblique]
+        inside = ~known | (oblique & (t > 0.0) & (
+            np.linalg.norm(t[:, None] * d - p, axis=1) <= TANGENT_REACH * radius_m))
+        return beam[inside], owner[inside], t[inside]
 
 
 def rescan_directions(points: np.ndarray, T_world_lidar: np.ndarray, directions: np.ndarray,
