@@ -31,7 +31,7 @@ NORMALIZATION_METHODS = ('msn', 'sphere', 'none')  # voxelization.py
 INPUT_TRANSFORMS = ('none', 'sqrt')  # network.py
 POOLINGS = ('lat_lon', 'longitude')  # network.py
 DESCRIPTOR_KINDS = ('network', 'handcrafted', 'fpfh')  # descriptors.py
-NETWORK_PRECISIONS = ('auto', 'fp32', 'bf16')  # inference.py
+NETWORK_PRECISIONS = ('auto', 'fp32', 'bf16', 'int8')  # inference.py
 MATCHING_METHODS = ('scg', 'mnn', 'nn')  # matching.py
 FILTER_METHODS = ('hcf', 'hcf_layers', 'seeded', 'sc2', 'none')  # filtering.py
 POSE_METHODS = ('svd', 'ransac')  # pose.py
@@ -166,8 +166,9 @@ class DescriptorConfig:
     kind: str = 'network'
     batch_size: int = 256
     # the network at inference (inference.py): 'auto' = bfloat16 on a CPU with bf16 units
-    # (about 3x faster, descriptors within cosine 0.9999), float32 elsewhere; 'fp32' gives the
-    # training network's results to float rounding
+    # (about 3x faster, descriptors within cosine 0.9999), else int8 where a registrar measures
+    # it faster and agreeing (AVX2 CPUs: oneDNN's int8 convolutions, descriptors within cosine
+    # 0.99), float32 elsewhere; 'fp32' gives the training network's results to float rounding
     precision: str = 'auto'
 
     def __post_init__(self) -> None:

@@ -134,14 +134,17 @@ class DescriptorExtractor:
 
     `model` is the trained `CylindricalConvNet` (kept as `self.model`); descriptors come from its
     inference twin (`inference.fuse_for_inference`) at `precision`, built on first use.
+    `calibration`: a callable returning grids (N, R, Lat, Lon) like the ones this extractor
+    will see, for an int8 twin's scales (without it, int8 is neither measured nor taken).
     """
 
     def __init__(self, model=None, *, device: str = 'cpu', batch_size: int = 256,
-                 precision: str = 'auto') -> None:
+                 precision: str = 'auto', calibration=None) -> None:
         self.model = model
         self.device = device
         self.batch_size = batch_size
         self.precision = precision
+        self.calibration = calibration
         self._runner = None
         if model is not None:
             self.model = model.to(device).eval()
@@ -153,11 +156,13 @@ class DescriptorExtractor:
 
     @property
     def runner(self):
-        """The network that computes descriptors (`FusedInferenceNet`), built once."""
+        """The network that computes descriptors (`FusedInferenceNet` or its int8 twin
+        `QuantizedInferenceNet`), built once."""
         if self._runner is None and self.model is not None:
             from vrhcf_core.inference import fuse_for_inference
 
-            self._runner = fuse_for_inference(self.model, self.precision)
+            self._runner = fuse_for_inference(self.model, self.precision,
+                                              calibration=self.calibration)
         return self._runner
 
     def __call__(self, grids: np.ndarray) -> np.ndarray:

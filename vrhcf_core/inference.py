@@ -36,11 +36,24 @@ the `fast` grid):
 is untouched. Precision 'auto' is measured, never assumed (`vrhcf_core/kernels.py`): bf16 where
 oneDNN runs it on this CPU and a probe batch shows it agreeing with float32 and faster, float32
 otherwise (and on CUDA, where the float32 path keeps results identical to the training network).
-On an AVX2-only CPU oneDNN has no bf16 convolutions and the float32 twin runs.
+On an AVX2-only CPU oneDNN has no bf16 convolutions and the float32 twin runs, unless its int8
+twin (`QuantizedInferenceNet`) is measured faster there.
+
+int8 (`QuantizedInferenceNet`, precision 'int8'): every convolution and its ReLU as one quantized
+op of torch's x86 / oneDNN engine (int8 weights per output channel, uint8 activations with one
+scale per layer, measured on calibration grids: a registrar's own pipeline on its synthetic room,
+`Registrar.calibration_grids`), the max-pool in uint8, the latitude head in float32. oneDNN has
+int8 convolutions for AVX2 (where it has no bf16 ones): on this project's CPU limited to AVX2
+(`scripts/avx2_only.sh`) the `lite` network's convolutions took 2.5 / 5.0 ms against 4.6 /
+8.9 ms in float32 (512 patches, one thread). 'auto' takes it only where bf16 is not taken, a
+probe shows it 1.2x faster than float32 on this CPU and its descriptors agree with float32's
+on grids it was not calibrated on (min cosine `INT8_MIN_COSINE`; measured 0.995 on 10 k real
+held-out patches for `lite`).
 """
 from __future__ import annotations
 
 import time
+import warnings
 
 import torch
 from torch import nn
@@ -58,9 +71,13 @@ _TINY = torch.finfo(torch.float32).tiny  # the 'sqrt' transform's floor (module 
 PROBE_BATCH = 64
 PROBE_PASS_MS = 20.0
 PROBE_MIN_COSINE = 0.999  # bf16 descriptors within this cosine of float32 (measured 0.9999)
+INT8_MIN_COSINE = 0.99  # int8 descriptors within this cosine of float32 (measured 0.995)
+INT8_CALIBRATION_GRIDS = 1024  # at most this many grids set the scales, as many check them
+_INT8_ENGINES = ('x86', 'onednn')  # torch's quantized engines with oneDNN's int8 convolutions
 
-__all__ = ['FusedInferenceNet', 'NETWORK_PRECISIONS', 'bf16_supported', 'fuse_for_inference',
-           'network_precision', 'resolve_precision']
+__all__ = ['FusedInferenceNet', 'INT8_MIN_COSINE', 'NETWORK_PRECISIONS', 'QuantizedInferenceNet',
+           'bf16_supported', 'fuse_for_inference', 'int8_engine', 'network_precision',
+           'resolve_precision']
 
 
 def resolve_precision(precision: str, device: str = 'cpu') -> str:
@@ -107,11 +124,46 @@ def _twin_ms(twin: FusedInferenceNet, grids: torch.Tensor, budget_ms: float | No
         return kernels.time_ms(lambda: twin(grids), budget_ms=budget_ms)
 
 
-def _choose_precision(net: CylindricalConvNet) -> str:
+def _choose_precision(net: CylindricalConvNet, calibration=None) -> str:
     """bf16 when oneDNN runs it on this CPU, it agrees with float32 (min cosine
-    `PROBE_MIN_COSINE`) and is `kernels.MIN_SPEEDUP` times faster, else fp32 (measured once
-    per process)."""
+    `PROBE_MIN_COSINE`) and is `kernels.MIN_SPEEDUP` times faster; else, given `calibration`
+    (a callable returning grids (N, R, Lat, Lon)), int8 when it agrees (`INT8_MIN_COSINE`) and
+    is that much faster; else fp32 (each measured once per process)."""
+    precision = _choose_bf16(net)
+    if precision == 'fp32' and calibration is not None:
+        precision = _choose_int8(net, calibration)
+    return precision
 
+
+def _split_calibration(grids) -> tuple[torch.Tensor, torch.Tensor]:
+    """(scales, check): every other grid, at most INT8_CALIBRATION_GRIDS each."""
+    grids = torch.as_tensor(grids, dtype=torch.float32)
+    if grids.dim() != 4 or len(grids) < 2:
+        raise ValueError(f'calibration grids must be (N >= 2, R, Lat, Lon), got '
+                         f'{tuple(grids.shape)}')
+    return grids[0::2][:INT8_CALIBRATION_GRIDS], grids[1::2][:INT8_CALIBRATION_GRIDS]
+
+
+def _choose_int8(net: CylindricalConvNet, calibration) -> str:
+    def probe() -> tuple[float | None, float | None, str]:
+        if int8_engine() is None:
+            return None, None, 'unsupported (no x86 / oneDNN quantized engine in this torch)'
+        scales, check = _split_calibration(calibration())
+        fp32 = FusedInferenceNet(net, precision='fp32')
+        int8 = QuantizedInferenceNet(fp32, scales)
+        with torch.inference_mode():
+            cosine = F.cosine_similarity(int8(check), fp32(check), dim=1).min().item()
+        if not cosine >= INT8_MIN_COSINE:
+            return None, None, f'disagrees with float32 (min cosine {cosine:.4f})'
+        grids = check[:PROBE_BATCH]
+        fp32_ms = _twin_ms(fp32, grids)
+        return _twin_ms(int8, grids, budget_ms=2 * fp32_ms), fp32_ms, ''
+
+    return kernels.choose('network_int8', f'network_int8/{_network_key(net)}', 'int8',
+                          probe).path
+
+
+def _choose_bf16(net: CylindricalConvNet) -> str:
     def probe() -> tuple[float | None, float | None, str]:
         if not bf16_supported():
             return None, None, 'unsupported (no oneDNN bf16 on this CPU)'
@@ -128,13 +180,31 @@ def _choose_precision(net: CylindricalConvNet) -> str:
     return kernels.choose('network', f'network/{_network_key(net)}', 'bf16', probe).path
 
 
-def network_precision(net: CylindricalConvNet, precision: str = 'auto') -> str:
-    """The precision `fuse_for_inference(net, precision)` runs `net` (in eval mode) in on the
-    CPU: explicit values as given, 'auto' as measured (bf16 only where its probe took it)."""
+def network_precision(net: CylindricalConvNet, precision: str = 'auto',
+                      calibration=None) -> str:
+    """The precision `fuse_for_inference(net, precision, calibration)` runs `net` (in eval
+    mode) in on the CPU: explicit values as given, 'auto' as measured (bf16, or int8 where
+    `calibration` is given, only where its probe took it)."""
     if net.training:  # the probe's twin folds BatchNorm's running statistics
         raise ValueError('network_precision: the network must be in eval mode (net.eval())')
     resolved = resolve_precision(precision)
-    return _choose_precision(net) if precision == 'auto' else resolved
+    return _choose_precision(net, calibration) if precision == 'auto' else resolved
+
+
+def int8_engine() -> str | None:
+    """The quantized engine the int8 twin runs on ('x86' or 'onednn', made torch's current
+    engine), or None where this torch has neither."""
+    engines = torch.backends.quantized.supported_engines
+    # torch warns that it will drop its quantized tensors in a later release; until then they
+    # are its only int8 convolutions here, and once gone the int8 probe fails and float32 runs
+    warnings.filterwarnings('ignore', message='torch.quantize_per_tensor, '
+                            'torch.quantize_per_channel', category=UserWarning)
+    for engine in _INT8_ENGINES:
+        if engine in engines:
+            if torch.backends.quantized.engine != engine:
+                torch.backends.quantized.engine = engine
+            return engine
+    return None
 
 
 def _pointwise_conv():
@@ -277,17 +347,22 @@ class FusedInferenceNet(nn.Module):
         self.fused_relu = True
         return _twin_ms(self, grids, budget_ms=2 * separate_ms), separate_ms, ''
 
+    def _input(self, x: torch.Tensor) -> torch.Tensor:
+        """The first layer's input (float32, channels-last): the input transform, then the 3D
+        stage's circular padding (Lon + 2 x layers). (B, R, Lat, Lon) is the folded 3D stage's
+        input as it is: its channels are the shells (`_radial_folded`)."""
+        x = x.float()
+        if self.input_transform == 'sqrt':  # not clamped to 0: see the module doc
+            x = x.clamp_min(_TINY).sqrt_()
+        x = circular_pad_longitude(x, self.pad_3d, self.pad_3d)
+        return x.contiguous(memory_format=torch.channels_last)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 4 or tuple(x.shape[1:]) != self.grid:
             raise ValueError(
                 f'x must have shape (B, {", ".join(map(str, self.grid))}) = (B, R, Lat, Lon), '
                 f'got {tuple(x.shape)}')
-        x = x.float()
-        if self.input_transform == 'sqrt':  # not clamped to 0: see the module doc
-            x = x.clamp_min(_TINY).sqrt_()
-        # (B, R, Lat, Lon) is the folded 3D stage's input: channels are shells (`_radial_folded`)
-        x = circular_pad_longitude(x, self.pad_3d, self.pad_3d).to(self.dtype)  # Lon + 2 * layers
-        x = x.contiguous(memory_format=torch.channels_last)
+        x = self._input(x).to(self.dtype)
         for weight, bias in zip(self.weights_3d, self.biases_3d):
             x = self._conv(x, weight, bias, (1, 0), (1, 1), True)  # Lon shrinks by 2
         # one shell left: (B, C, Lat, Lon)
@@ -308,14 +383,115 @@ class FusedInferenceNet(nn.Module):
         return F.normalize(x, dim=1)
 
 
-def fuse_for_inference(net: CylindricalConvNet, precision: str = 'auto') -> FusedInferenceNet:
-    """`FusedInferenceNet` of `net` (in eval mode) at `precision` ('auto' | 'fp32' | 'bf16').
+def fuse_for_inference(net: CylindricalConvNet, precision: str = 'auto',
+                       calibration=None) -> FusedInferenceNet | QuantizedInferenceNet:
+    """The inference twin of `net` (in eval mode) at `precision` ('auto' | 'fp32' | 'bf16' |
+    'int8'): a `FusedInferenceNet`, or for int8 a `QuantizedInferenceNet` whose scales come
+    from `calibration` (a callable returning grids (N, R, Lat, Lon); required for int8).
 
-    'auto' is measured: bf16 only where it runs on this CPU, agrees with float32 and is faster
-    (`_choose_precision`); the fused conv + ReLU likewise (`FusedInferenceNet.fuse_relu`)."""
+    'auto' is measured: bf16 only where it runs on this CPU, agrees with float32 and is faster,
+    int8 likewise where bf16 is not taken and `calibration` is given (`_choose_precision`);
+    the fused conv + ReLU likewise (`FusedInferenceNet.fuse_relu`)."""
     device = next(net.parameters()).device
-    resolved = (network_precision(net, precision) if device.type == 'cpu'
+    resolved = (network_precision(net, precision, calibration) if device.type == 'cpu'
                 else resolve_precision(precision, device.type))
+    if resolved == 'int8':
+        if device.type != 'cpu':
+            raise ValueError('int8: the quantized twin runs on the CPU only')
+        if calibration is None:
+            raise ValueError('int8 needs calibration grids (fuse_for_inference(..., '
+                             'calibration=callable))')
+        scales, _ = _split_calibration(calibration())
+        return QuantizedInferenceNet(FusedInferenceNet(net, precision='fp32'), scales)
     twin = FusedInferenceNet(net, precision=resolved).to(device)
     twin.fuse_relu()
     return twin
+
+
+class QuantizedInferenceNet(nn.Module):
+    """int8 twin of a float32 `FusedInferenceNet` (CPU): the same input `(B, R, Lat, Lon)` and
+    output `(B, D)`, the same folded layers and hoisted circular padding, every convolution and
+    its ReLU one quantized op (torch's x86 / oneDNN engine, `int8_engine`).
+
+    Weights int8, symmetric per output channel (scale = max |w| / 127); activations uint8 with
+    one scale per layer from `calibration` grids (N, R, Lat, Lon) run through the float32
+    twin: after a ReLU the largest value / 255 (zero point 0), without one (the projection)
+    the min-max range. Zero padding of latitude pads with the zero point, i.e. with 0.0.
+    A network whose 2D layers pad latitude unevenly (an undilated kernel-2 layer) raises
+    ValueError (float32 or bf16 run it).
+    """
+
+    precision = 'int8'
+    fused_relu = True  # the ReLU is part of each quantized convolution
+
+    def __init__(self, twin: FusedInferenceNet, calibration: torch.Tensor) -> None:
+        super().__init__()
+        from torch.ao.nn.intrinsic.quantized import ConvReLU2d
+        from torch.ao.nn.quantized import Conv2d
+
+        if twin.precision != 'fp32':
+            raise ValueError(f'QuantizedInferenceNet: needs the float32 twin, got '
+                             f'{twin.precision}')
+        if any(pad[0] != pad[1] for _, pad, _ in twin.layout_2d):
+            raise ValueError('QuantizedInferenceNet: a 2D layer pads latitude unevenly')
+        if int8_engine() is None:
+            raise ValueError('QuantizedInferenceNet: no x86 / oneDNN quantized engine')
+        self.grid, self.key = twin.grid, twin.key
+        self.descriptor_dim, self.input_transform = twin.descriptor_dim, twin.input_transform
+        self.pad_3d, self.pad_2d = twin.pad_3d, twin.pad_2d
+        self.num_3d = len(twin.weights_3d)
+        self.latitude_head = twin.latitude_head
+        layers = [(w, b, (1, 0), (1, 1), True) for w, b in zip(twin.weights_3d, twin.biases_3d)]
+        layers += [(w, b, (pad[0], 0), dilation, relu) for (dilation, pad, relu), w, b in
+                   zip(twin.layout_2d, twin.weights_2d, twin.biases_2d)]
+        with torch.inference_mode():
+            x = twin._input(calibration)
+            self.input_scale = _uint8_params(x, relu=True)[0]
+            convs = []
+            for index, (weight, bias, padding, dilation, relu) in enumerate(layers):
+                if index == self.num_3d:
+                    x = circular_pad_longitude(x, *self.pad_2d).contiguous(
+                        memory_format=torch.channels_last)
+                x = F.conv2d(x, weight, bias, padding=padding, dilation=dilation)
+                if relu:
+                    x = F.relu(x)
+                weight = weight.detach().float().contiguous()
+                conv = (ConvReLU2d if relu else Conv2d)(
+                    weight.shape[1], weight.shape[0], tuple(weight.shape[2:]), padding=padding,
+                    dilation=tuple(dilation))
+                scale = weight.abs().amax(dim=(1, 2, 3)).clamp_min(1e-12) / 127.0
+                conv.set_weight_bias(torch.quantize_per_channel(
+                    weight, scale.double(), torch.zeros(len(scale), dtype=torch.long), 0,
+                    torch.qint8), bias.detach().float())
+                conv.scale, conv.zero_point = _uint8_params(x, relu=relu)
+                convs.append(conv)
+        self.convs = nn.ModuleList(convs)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 4 or tuple(x.shape[1:]) != self.grid:
+            raise ValueError(
+                f'x must have shape (B, {", ".join(map(str, self.grid))}) = (B, R, Lat, Lon), '
+                f'got {tuple(x.shape)}')
+        q = torch.quantize_per_tensor(FusedInferenceNet._input(self, x), self.input_scale, 0,
+                                      torch.quint8)
+        for index, conv in enumerate(self.convs):
+            if index == self.num_3d:  # one shell left: the 2D stage's circular padding
+                q = circular_pad_longitude(q, *self.pad_2d).contiguous(
+                    memory_format=torch.channels_last)
+            q = conv(q)
+        if self.latitude_head is None:
+            x = F.max_pool2d(q, kernel_size=tuple(q.shape[2:])).dequantize().flatten(1)
+        else:
+            x = F.max_pool2d(q, kernel_size=(1, q.shape[3])).dequantize()[..., 0]
+            x = self.latitude_head(x.flatten(1))
+        return F.normalize(x, dim=1)
+
+
+def _uint8_params(values: torch.Tensor, *, relu: bool) -> tuple[float, int]:
+    """(scale, zero point) of uint8 for `values`: [0, max] after a ReLU, [min, max] else."""
+    high = max(float(values.max()), 0.0)
+    if relu:
+        return max(high, 1e-8) / 255.0, 0
+    low = min(float(values.min()), 0.0)
+    scale = max(high - low, 1e-8) / 255.0
+    return scale, int(min(255, max(0, round(-low / scale))))

@@ -216,7 +216,8 @@ class Registrar:
             model = _load_model(self.config, weights, self.device)
         self.extractor = DescriptorExtractor(model, device=self.device,
                                              batch_size=self.config.descriptor.batch_size,
-                                             precision=self.config.descriptor.precision)
+                                             precision=self.config.descriptor.precision,
+                                             calibration=self.calibration_grids)
         self.confidence_model = _load_confidence(self.config)
         self._helper = HelperThread('vrhcf-describe')  # `register`'s helper thread
 
@@ -245,6 +246,22 @@ class Registrar:
         warm.config = replace(self.config, keypoints=replace(
             kp, num_keypoints=capped, min_keypoints=min(kp.min_keypoints, capped)))
         warm.register(source, target)
+
+    def calibration_grids(self) -> np.ndarray:
+        """The normalized grids (N, R, Lat, Lon) of both sides of the synthetic room pair
+        (`synthetic_room_pair`) through this configuration's geometry: what an int8 network's
+        activation scales are measured on (`vrhcf_core.inference.QuantizedInferenceNet`), the
+        same for every run of one configuration."""
+        source, target, _ = synthetic_room_pair()
+        grids = []
+
+        def keep(side_grids: np.ndarray) -> np.ndarray:  # the network, not run
+            grids.append(side_grids)
+            return np.zeros((len(side_grids), 1), np.float32)
+
+        for side, points in (('source', source), ('target', target)):
+            self._describe_side(points, side, keep)
+        return np.concatenate(grids)
 
     def describe(self, points: np.ndarray, *, side: str) -> CloudFeatures:
         """Preprocess one cloud and describe its keypoints (the per-cloud half of `register`).

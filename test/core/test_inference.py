@@ -6,11 +6,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from vrhcf_core import RegistrationConfig
+from vrhcf_core import RegistrationConfig, inference
 from vrhcf_core.config import ConfigError, DescriptorConfig
 from vrhcf_core.descriptors import DescriptorExtractor
 from vrhcf_core.inference import (
     FusedInferenceNet,
+    QuantizedInferenceNet,
     bf16_supported,
     fuse_for_inference,
     resolve_precision,
@@ -110,6 +111,7 @@ def test_precision_choices():
     assert resolve_precision('auto') == ('bf16' if bf16_supported() else 'fp32')
     with pytest.raises(ValueError, match='precision'):
         resolve_precision('fp16')
+    assert resolve_precision('int8') == 'int8'
     with pytest.raises(ConfigError, match='descriptor.precision'):
         DescriptorConfig(precision='int4')
 
@@ -150,3 +152,52 @@ def test_fused_relu_matches_separate_ops(precision, monkeypatch):
     assert not twin.fuse_relu()
     with torch.inference_mode():
         torch.testing.assert_close(twin(x), separate)
+
+
+def _lite_registrar(precision='fp32'):
+    from vrhcf_core import Registrar
+
+    return Registrar(RegistrationConfig.preset('lite').with_stage(
+        descriptor={'precision': precision}))
+
+
+def test_int8_twin_agrees_with_float32_where_it_was_not_calibrated():
+    registrar = _lite_registrar()
+    grids = registrar.calibration_grids()  # the synthetic room through lite's geometry
+    assert grids.ndim == 4 and len(grids) > 500
+    assert np.array_equal(grids, registrar.calibration_grids())  # the same every time
+    scales, check = inference._split_calibration(grids)
+    fp32 = FusedInferenceNet(registrar.extractor.model, precision='fp32')
+    int8 = QuantizedInferenceNet(fp32, scales)
+    with torch.inference_mode():
+        reference, quantized = fp32(check), int8(check)
+        # the longitude wrap is kept: a roll of the input by whole cells changes nothing
+        rolled = int8(torch.roll(check[:64], shifts=5, dims=-1))
+    cosine = F.cosine_similarity(quantized, reference, dim=1)
+    assert cosine.min() >= inference.INT8_MIN_COSINE and cosine.median() > 0.999
+    torch.testing.assert_close(rolled, quantized[:64], atol=2e-2, rtol=0)
+    assert torch.allclose(quantized.norm(dim=1), torch.ones(len(check)), atol=1e-5)
+    with pytest.raises(ValueError, match='shape'):
+        int8(check[:, :, :, :-1])
+    with pytest.raises(ValueError, match='float32 twin'):
+        QuantizedInferenceNet(FusedInferenceNet(registrar.extractor.model, precision='bf16'),
+                              scales)
+
+
+def test_int8_needs_calibration_and_registers_with_it():
+    net = _trained_like(NETWORKS['fast']())
+    with pytest.raises(ValueError, match='calibration'):
+        fuse_for_inference(net, 'int8')
+    registrar = _lite_registrar('int8')
+    assert isinstance(registrar.extractor.runner, QuantizedInferenceNet)
+    source, target, T_true = registrar_pair()
+    result = registrar.register(source, target)
+    error = np.linalg.inv(T_true) @ result.transformation
+    angle = np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle < 2.0 and np.linalg.norm(error[:3, 3]) < 0.05
+
+
+def registrar_pair():
+    from vrhcf_core.registrar import synthetic_room_pair
+
+    return synthetic_room_pair(seed=3)  # not the calibration room (seed 0)

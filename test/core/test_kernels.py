@@ -261,3 +261,54 @@ def test_source_commit_names_this_checkout_or_says_unknown(tmp_path, monkeypatch
     fake.write_text('')
     monkeypatch.setattr(kernels, '__file__', str(fake))
     assert kernels.source_commit() == 'unknown'
+
+
+def _lite_registrar(**stages):
+    from vrhcf_core import Registrar
+
+    config = RegistrationConfig.preset('lite')
+    return Registrar(config.with_stage(**stages) if stages else config)
+
+
+def test_int8_is_measured_only_where_bf16_is_not_taken_and_a_registrar_calibrates(monkeypatch):
+    monkeypatch.setattr(inference, 'bf16_supported', lambda: False)  # as on an AVX2-only CPU
+    registrar = _lite_registrar()
+    runner = registrar.extractor.runner
+    [choice] = [c for c in kernels.choices() if c.kernel == 'network_int8']
+    assert runner.precision == choice.path and choice.source == 'probe'
+    if choice.path == 'int8':
+        assert isinstance(runner, inference.QuantizedInferenceNet)
+        assert choice.fast_ms * kernels.MIN_SPEEDUP <= choice.fp32_ms
+    else:
+        assert isinstance(runner, inference.FusedInferenceNet)
+    # descriptors that disagree with float32 are not taken, however fast
+    kernels.reset()
+    monkeypatch.setattr(inference, 'INT8_MIN_COSINE', 1.01)
+    assert _lite_registrar().extractor.runner.precision == 'fp32'
+    [choice] = [c for c in kernels.choices() if c.kernel == 'network_int8']
+    assert choice.reason.startswith('disagrees') and choice.fast_ms is None
+    # a torch without the quantized engine: float32, nothing timed
+    kernels.reset()
+    monkeypatch.setattr(inference, 'int8_engine', lambda: None)
+    assert _lite_registrar().extractor.runner.precision == 'fp32'
+    [choice] = [c for c in kernels.choices() if c.kernel == 'network_int8']
+    assert choice.reason.startswith('unsupported')
+    # without calibration grids (a bare network) int8 is never considered
+    kernels.reset()
+    assert inference.fuse_for_inference(_fast_net(), 'auto').precision == 'fp32'
+    assert not [c for c in kernels.choices() if c.kernel == 'network_int8']
+
+
+def test_int8_is_not_probed_where_bf16_is_taken(monkeypatch):
+    monkeypatch.setattr(inference, '_choose_bf16', lambda net: 'bf16')
+    assert _lite_registrar().extractor.runner.precision == 'bf16'
+    assert not [c for c in kernels.choices() if c.kernel == 'network_int8']
+
+
+def test_int8_forced_by_the_environment(monkeypatch):
+    monkeypatch.setenv('VRHCF_KERNELS', 'network=fp32,network_int8=int8')
+    runner = _lite_registrar().extractor.runner
+    assert isinstance(runner, inference.QuantizedInferenceNet)
+    monkeypatch.setenv('VRHCF_KERNELS', 'fp32')  # every kernel on its safe path
+    kernels.reset()
+    assert _lite_registrar().extractor.runner.precision == 'fp32'
