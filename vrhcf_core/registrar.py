@@ -134,7 +134,8 @@ def default_preset(device: str = 'auto') -> str:
     - 'fast' on a GPU, or where its network runs as its bf16 twin (the precision probe of
       `vrhcf_core.inference` measured bf16 faster than float32 on this CPU: bf16 / AMX units);
     - 'lite' where float32 is all this CPU runs fast: `fast` with the network distilled from
-      it at a third of its float32 cost (same grids, matching, filtering and verdict);
+      it at a third of its float32 cost (same grids, matching, filtering and verdict), run as
+      its int8 twin where a registrar's probe measures that faster (AVX2 CPUs);
     - 'handcrafted' when no trained weights are shipped (it needs none).
 
     The decision is logged once; `vrhcf info` and every result's `preset` name it. Naming a

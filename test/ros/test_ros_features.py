@@ -65,9 +65,10 @@ def test_a_target_paired_with_n_sources_is_described_once(rng, pipeline, feature
         assert [m.header.stamp for m in transforms] == stamps
         assert registrar.describes == {'source': 4, 'target': 1}
         assert registrar.pair_calls == 4
+        # the last pair is counted just after its outputs went out
+        assert peer.wait_for(lambda: values_of(under_test)['pairs_registered'] == 4, 5.0)
         values = values_of(under_test)
-        assert values['pairs'] == 4 and values['pairs_registered'] == 4
-        assert values['pairs_dropped_stale'] == 0
+        assert values['pairs'] == 4 and values['pairs_dropped_stale'] == 0
         # each pair needed two clouds: 5 described, 3 times the target again
         assert (values['feature_cache_misses'], values['feature_cache_hits']) == (5, 3)
         for msg in transforms:

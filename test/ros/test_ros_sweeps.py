@@ -63,8 +63,11 @@ def test_calibrate_mode_registers_each_accumulation_of_sweeps(rng):
             assert peer.wait_for(
                 lambda n=index + 1: under_test.node.diagnostics_values()[2]['pairs'] == n, 15.0)
         assert peer.wait_for(lambda: len(transforms) == 2, 15.0)
+        # the last pair is counted just after its outputs went out
+        assert peer.wait_for(
+            lambda: under_test.node.diagnostics_values()[2]['pairs_registered'] == 2, 5.0)
         values = under_test.node.diagnostics_values()[2]
-        assert values['pairs'] == 8 and values['pairs_registered'] == 2
+        assert values['pairs'] == 8
         assert values['calibration_samples'] == 2
     assert registrar.calls == 2
     for accumulated_source, accumulated_target in registrar.clouds:
