@@ -168,7 +168,8 @@ class DescriptorConfig:
     # the network at inference (inference.py): 'auto' = bfloat16 on a CPU with bf16 units
     # (about 3x faster, descriptors within cosine 0.9999), else int8 where a registrar measures
     # it faster and agreeing (AVX2 CPUs: oneDNN's int8 convolutions, descriptors within cosine
-    # 0.99), float32 elsewhere; 'fp32' gives the training network's results to float rounding
+    # 0.998 on its probe grids: `lite`'s network), float32 elsewhere; 'fp32' gives the training
+    # network's results to float rounding
     precision: str = 'auto'
 
     def __post_init__(self) -> None:

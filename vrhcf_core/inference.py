@@ -47,8 +47,8 @@ int8 convolutions for AVX2 (where it has no bf16 ones): on this project's CPU li
 (`scripts/avx2_only.sh`) the `lite` network's convolutions took 2.5 / 5.0 ms against 4.6 /
 8.9 ms in float32 (512 patches, one thread). 'auto' takes it only where bf16 is not taken, a
 probe shows it 1.2x faster than float32 on this CPU and its descriptors agree with float32's
-on grids it was not calibrated on (min cosine `INT8_MIN_COSINE`; measured 0.995 on 10 k real
-held-out patches for `lite`).
+on calibration grids it was not scaled on (min cosine `INT8_MIN_COSINE`, 0.998: `lite`'s
+passes, 0.9986, and is within 0.995 on 10 k real held-out patches; `fast`'s, 0.9949, does not).
 """
 from __future__ import annotations
 
@@ -71,7 +71,11 @@ _TINY = torch.finfo(torch.float32).tiny  # the 'sqrt' transform's floor (module 
 PROBE_BATCH = 64
 PROBE_PASS_MS = 20.0
 PROBE_MIN_COSINE = 0.999  # bf16 descriptors within this cosine of float32 (measured 0.9999)
-INT8_MIN_COSINE = 0.99  # int8 descriptors within this cosine of float32 (measured 0.995)
+# int8 descriptors within this cosine of float32 on the probe's grids, chosen on validation
+# pairs: `lite`'s int8 twin (min 0.9986 on them) kept RR and the verdict on 107 validation pairs,
+# `outdoor`'s (fast's network; 0.9978) lost 3 of 45 street validation pairs and accepted a wrong
+# one, `fast`'s reached 0.9949
+INT8_MIN_COSINE = 0.998
 INT8_CALIBRATION_GRIDS = 1024  # at most this many grids set the scales, as many check them
 _INT8_ENGINES = ('x86', 'onednn')  # torch's quantized engines with oneDNN's int8 convolutions
 
