@@ -123,7 +123,10 @@ def test_info_names_the_cpu_the_kernels_and_times_them(tmp_path, capsys):
     chosen = {c['kernel']: c['path'] for c in report['kernels']}
     assert chosen['sc2'] in ('int8', 'fp32') and chosen['network'] in ('bf16', 'fp32')
     assert report['registration']['pairs'] >= 1 and report['registration']['median_total_s'] > 0
-    assert report['network']['chosen_precision'] == chosen['network']
+    # the registrar's network: its int8 twin where that probe took it (bf16 not taken), else
+    # the precision the bf16 probe chose
+    expected = 'int8' if chosen.get('network_int8') == 'int8' else chosen['network']
+    assert report['network']['chosen_precision'] == expected
     from vrhcf_core.registrar import default_preset
 
     assert report['preset'] == default_preset()
