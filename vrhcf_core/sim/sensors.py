@@ -450,9 +450,7 @@ class SpinningLidar:
             beam, owner, hit = self._tangent_hits(beam, owner, every[index[owner]],
                                                   normals[index[owner]], surfel_radius_m)
         beam_ring = (beam % self.num_rings).astype(np.uint16)
-        az = (beam // self.num_rings) * step + self.ring_azimuth_offsets_rad[beam_ring]
-        el = rings[beam_ring]
-        dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+        dirs = self._beam_directions(beam)
         value = hit
         valid = np.ones(len(beam), dtype=bool)
         if self.noise:
