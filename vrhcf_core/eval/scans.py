@@ -524,7 +524,7 @@ def make_rig_pair(scan: np.ndarray, *, name: str, index: int = 0, seed: int = 0,
     (the consecutive registrations of calibrate mode, `vrhcf_core/eval/rig_calibration.py`).
 
     `surfels` 'tangent': each roof point is a disc in its tangent plane (normal from its
-    neighbours within 2 surfel radii), so the side returns lie on the roof scan's surfaces, as
+    neighbours within 6 surfel radii), so the side returns lie on the roof scan's surfaces, as
     a real side sensor's lie on the world's; 'facing' (the generator before): discs facing the
     side sensor, which put its returns up to a surfel radius (0.05-0.19 m) off the surface
     where its beams meet it obliquely, in a pattern fixed by the mount, an error no
