@@ -227,15 +227,8 @@ def scan_grids(registrar, paths, side: str = 'target') -> torch.Tensor:
     `paths` described as `side` (loaded as `ScanDataset` loads them), concatenated."""
     from vrhcf_core.eval.scans import load_scan
 
-    grids: list[np.ndarray] = []
-
-    def capture(batch: np.ndarray) -> np.ndarray:  # the grids only: no network run
-        grids.append(np.array(batch, dtype=np.float32))
-        return np.zeros((len(batch), registrar.extractor.model.descriptor_dim), np.float32)
-
-    for path in paths:
-        registrar._describe_side(load_scan(path), side, capture)
-    return torch.from_numpy(np.concatenate(grids))
+    return torch.from_numpy(np.concatenate([registrar.grids(load_scan(path), side=side)
+                                            for path in paths]))
 
 
 def batched(model: nn.Module, grids: torch.Tensor, batch_size: int) -> torch.Tensor:

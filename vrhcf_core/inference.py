@@ -52,6 +52,7 @@ passes, 0.9986, and is within 0.995 on 10 k real held-out patches; `fast`'s, 0.9
 """
 from __future__ import annotations
 
+import functools
 import time
 import warnings
 
@@ -397,6 +398,8 @@ def fuse_for_inference(net: CylindricalConvNet, precision: str = 'auto',
     int8 likewise where bf16 is not taken and `calibration` is given (`_choose_precision`);
     the fused conv + ReLU likewise (`FusedInferenceNet.fuse_relu`)."""
     device = next(net.parameters()).device
+    if calibration is not None:  # the probe and the twin below measure the same grids, once
+        calibration = functools.cache(calibration)
     resolved = (network_precision(net, precision, calibration) if device.type == 'cpu'
                 else resolve_precision(precision, device.type))
     if resolved == 'int8':

@@ -189,10 +189,11 @@ def ransac_pose(
     return T, mask
 
 
-def _normals(points: np.ndarray, tree, *, radius_m: float, max_nn: int) -> np.ndarray:
-    """Unoriented unit normals (N, 3): the least-variance axis of each point's neighbourhood (up
-    to `max_nn` neighbours within `radius_m`, the point itself included; Open3D's hybrid search).
-    Points with fewer than 3 neighbours get a zero normal (they drop out of point-to-plane)."""
+def _neighbourhood_spread(points: np.ndarray, tree, *, radius_m: float, max_nn: int
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(count (N,), eigenvalues (N, 3) ascending, eigenvectors (N, 3, 3))`` of the scatter of
+    each point's neighbourhood: up to `max_nn` neighbours within `radius_m`, the point itself
+    included (Open3D's hybrid search)."""
     distance, index = tree.query(points, k=min(max_nn, len(points)), distance_upper_bound=radius_m)
     distance, index = distance.reshape(len(points), -1), index.reshape(len(points), -1)
     valid = np.isfinite(distance)  # (N, k)
@@ -202,8 +203,15 @@ def _normals(points: np.ndarray, tree, *, radius_m: float, max_nn: int) -> np.nd
     weight = valid[..., None].astype(np.float64)
     mean = (neighbours * weight).sum(axis=1) / np.maximum(count, 1)[:, None]
     centred = (neighbours - mean[:, None, :]) * weight
-    covariance = np.einsum('nki,nkj->nij', centred, centred)
-    _, vectors = np.linalg.eigh(covariance)  # ascending eigenvalues
+    values, vectors = np.linalg.eigh(np.einsum('nki,nkj->nij', centred, centred))
+    return count, values, vectors
+
+
+def _normals(points: np.ndarray, tree, *, radius_m: float, max_nn: int) -> np.ndarray:
+    """Unoriented unit normals (N, 3): the least-variance axis of each point's neighbourhood
+    (`_neighbourhood_spread`). Points with fewer than 3 neighbours get a zero normal (they drop
+    out of point-to-plane)."""
+    count, _, vectors = _neighbourhood_spread(points, tree, radius_m=radius_m, max_nn=max_nn)
     normals = vectors[:, :, 0]
     normals[count < 3] = 0.0
     return normals

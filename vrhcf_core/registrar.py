@@ -248,21 +248,30 @@ class Registrar:
             kp, num_keypoints=capped, min_keypoints=min(kp.min_keypoints, capped)))
         warm.register(source, target)
 
+    def grids(self, points: np.ndarray, *, side: str) -> np.ndarray:
+        """The normalized spherical grids (K, R, Lat, Lon) float32 that `describe(points,
+        side=side)` gives the network, without running it."""
+        grids = []
+
+        def keep(side_grids: np.ndarray) -> np.ndarray:  # the network, not run
+            grids.append(np.asarray(side_grids, dtype=np.float32))
+            dim = getattr(self.extractor.model, 'descriptor_dim', 1)
+            return np.zeros((len(side_grids), dim), np.float32)
+
+        self._describe_side(points, side, keep)
+        if not grids:  # too few points for any keypoint
+            vg = self.config.voxel_grid
+            return np.zeros((0, vg.num_radial, vg.num_latitude, vg.num_longitude), np.float32)
+        return np.concatenate(grids)
+
     def calibration_grids(self) -> np.ndarray:
         """The normalized grids (N, R, Lat, Lon) of both sides of the synthetic room pair
         (`synthetic_room_pair`) through this configuration's geometry: what an int8 network's
         activation scales are measured on (`vrhcf_core.inference.QuantizedInferenceNet`), the
         same for every run of one configuration."""
         source, target, _ = synthetic_room_pair()
-        grids = []
-
-        def keep(side_grids: np.ndarray) -> np.ndarray:  # the network, not run
-            grids.append(side_grids)
-            return np.zeros((len(side_grids), 1), np.float32)
-
-        for side, points in (('source', source), ('target', target)):
-            self._describe_side(points, side, keep)
-        return np.concatenate(grids)
+        return np.concatenate([self.grids(source, side='source'),
+                               self.grids(target, side='target')])
 
     def describe(self, points: np.ndarray, *, side: str) -> CloudFeatures:
         """Preprocess one cloud and describe its keypoints (the per-cloud half of `register`).

@@ -65,6 +65,7 @@ from scipy.spatial import cKDTree
 from vrhcf_core.accumulate import SweepAccumulator
 from vrhcf_core.eval.datasets import DatasetError, read_point_cloud
 from vrhcf_core.eval.pair_protocol import InMemoryPair
+from vrhcf_core.pose import _neighbourhood_spread
 from vrhcf_core.preprocess import voxel_downsample
 from vrhcf_core.sim.overlap import check_overlap_range, measure_overlap
 from vrhcf_core.sim.sensors import LivoxLidar, SpinningLidar
@@ -605,15 +606,8 @@ def _surface_normals(points: np.ndarray, *, radius_m: float, max_nn: int = 30) -
     `max_nn` points within `radius_m`) is no surface: fewer than 5 points, a line (a single
     ring of a sparse LiDAR scan: middle spread under a tenth of the largest) or a volume
     (vegetation: least spread over a third of the middle)."""
-    tree = cKDTree(points)
-    distance, index = tree.query(points, k=min(max_nn, len(points)), distance_upper_bound=radius_m)
-    valid = np.isfinite(distance)  # (N, k)
-    neighbours = points[np.where(valid, index, 0)]  # (N, k, 3)
-    count = valid.sum(axis=1)
-    weight = valid[..., None].astype(np.float64)
-    mean = (neighbours * weight).sum(axis=1) / np.maximum(count, 1)[:, None]
-    centred = (neighbours - mean[:, None, :]) * weight
-    values, vectors = np.linalg.eigh(np.einsum('nki,nkj->nij', centred, centred))
+    count, values, vectors = _neighbourhood_spread(points, cKDTree(points), radius_m=radius_m,
+                                                   max_nn=max_nn)
     normals = vectors[:, :, 0]
     surface = (count >= 5) & (values[:, 1] >= 0.1 * values[:, 2]) & (
         values[:, 0] <= (1.0 / 3.0) * values[:, 1])
