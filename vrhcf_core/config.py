@@ -109,10 +109,25 @@ class KeypointConfig:
 class PatchConfig:
     radius_m: float = 0.3
     num_points: int = 512  # fixed points per patch (keypoint kept)
+    # Multi-scale descriptors: one patch per factor (radius_m x factor, num_points each) around
+    # every keypoint, each described by the same network, the unit descriptors concatenated and
+    # divided by sqrt(len(scales)) (a unit vector whose squared distance is the mean of the
+    # scales'). (1.0,): the single-scale descriptor the weights were trained on.
+    scales: tuple[float, ...] = (1.0,)
 
     def __post_init__(self) -> None:
         _check(self.radius_m > 0.0, 'radius_m', f'must be > 0, got {self.radius_m}')
         _check(self.num_points >= 8, 'patches.num_points', f'must be >= 8, got {self.num_points}')
+        try:
+            scales = tuple(float(v) for v in (self.scales if isinstance(self.scales, (list, tuple))
+                                              else (self.scales,)))
+        except (TypeError, ValueError):
+            scales = ()
+        _check(len(scales) >= 1 and all(math.isfinite(v) and v > 0.0 for v in scales),
+               'patches.scales', f'must be one or more factors > 0, got {self.scales!r}')
+        _check(len(set(scales)) == len(scales), 'patches.scales',
+               f'must not repeat a factor, got {self.scales!r}')
+        object.__setattr__(self, 'scales', scales)
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass, field, replace
 import logging
+import math
 from pathlib import Path
 import time
 
@@ -34,7 +35,7 @@ from vrhcf_core.keypoints import keypoints_from_config
 from vrhcf_core.matching import match_from_config
 from vrhcf_core.network import network_for
 from vrhcf_core.pose import pose_from_config, refine_icp, weighted_svd
-from vrhcf_core.preprocess import InputError, preprocess_cloud
+from vrhcf_core.preprocess import InputError, preprocess_cloud, voxel_downsample
 from vrhcf_core.scoring import (
     ConfidenceModel,
     Evidence,
@@ -302,7 +303,8 @@ class Registrar:
         idx = keypoints_from_config(cloud, cfg.keypoints, rng=rng)
         keypoints = cloud[idx]  # (K, 3)
         timings['keypoints'] = time.perf_counter() - start
-        descriptors = self._describe(cloud, keypoints, rng, timings, network)  # (K, D)
+        descriptors = self._describe(cloud, keypoints, rng, timings, network,
+                                     voxel_m=preprocess.voxel_size_m)  # (K, D)
         sample = _cap(cloud, FITNESS_SAMPLE, rng)  # (<= FITNESS_SAMPLE, 3) scores every pose
         # the pair half searches the target's KD-tree: built here, in the side's own thread
         tree = cKDTree(cloud) if side == 'target' else None
@@ -475,7 +477,8 @@ class Registrar:
         return int(inlier_mask(corr_source[rest], corr_target[rest], rival,
                                threshold_m=threshold).sum())
 
-    def _describe(self, points, centers, rng, timings, network) -> np.ndarray:
+    def _describe(self, points, centers, rng, timings, network, *,
+                  voxel_m: float = 0.0) -> np.ndarray:
         """Descriptors (K, D) of `centers` in `points`; adds the stages' times to `timings`."""
         vg, pc = self.config.voxel_grid, self.config.patches
         if self.config.descriptor.kind == 'fpfh':  # the 'w/o SV' ablation: a point descriptor
@@ -483,13 +486,28 @@ class Registrar:
             descriptors = describe_fpfh(points, centers, radius_m=pc.radius_m)
             timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
             return descriptors
-        spherical = grids_from_config(points, centers, pc, vg, rng=rng)
-        for key, value in spherical.timings.items():
-            timings[key] = timings.get(key, 0.0) + value
+        grids = []
+        for factor in pc.scales:  # patches.scales: one patch per radius around each keypoint
+            patches, cloud = pc, points
+            if factor != 1.0:  # a larger patch on a coarser grid: the same points per patch
+                patches = replace(pc, radius_m=pc.radius_m * factor)
+                if factor > 1.0 and voxel_m > 0.0:
+                    cloud = voxel_downsample(points, voxel_m * factor).astype(np.float32)
+            spherical = grids_from_config(cloud, centers, patches, vg, rng=rng)
+            for key, value in spherical.timings.items():
+                timings[key] = timings.get(key, 0.0) + value
+            grids.append(spherical.grids)
         start = time.perf_counter()
-        descriptors = network(spherical.grids)  # (K, D)
+        # one network call for every scale (a side queues its batches once: SharedBatches)
+        descriptors = network(grids[0] if len(grids) == 1 else np.concatenate(grids))
         timings['descriptor'] = timings.get('descriptor', 0.0) + time.perf_counter() - start
-        return descriptors
+        if len(grids) == 1:
+            return descriptors  # (K, D)
+        # (S, K, D) -> (K, S * D): the scales' unit descriptors side by side, scaled to a unit
+        # vector, so a squared distance is the mean of the scales'
+        per_scale = descriptors.reshape(len(grids), len(centers), -1)
+        return (np.concatenate(list(per_scale), axis=1)
+                / np.float32(math.sqrt(len(grids)))).astype(np.float32)
 
     def _estimate_pose(self, source: np.ndarray, target: np.ndarray,
                        weights: np.ndarray) -> tuple[np.ndarray, str]:

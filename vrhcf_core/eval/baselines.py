@@ -195,19 +195,36 @@ def _confidence_model():
 BASELINES = {'fpfh-ransac': FpfhRansac, 'fpfh-fgr': FpfhFgr, 'icp': IcpFromIdentity}
 
 
+def _split_top_level(spec: str) -> list[str]:
+    """`spec` split at the commas outside brackets: 'vrhcf:fast,patches.scales=(1, 2)' gives
+    ['vrhcf:fast', 'patches.scales=(1, 2)']."""
+    parts, depth, start = [], 0, 0
+    for index, char in enumerate(spec):
+        if char in '([{':
+            depth += 1
+        elif char in ')]}':
+            depth = max(depth - 1, 0)
+        elif char == ',' and depth == 0:
+            parts.append(spec[start:index])
+            start = index + 1
+    parts.append(spec[start:])
+    return parts
+
+
 def parse_vrhcf_spec(spec: str, *, seed: int = 0):
     """'vrhcf[:preset][,stage.field=value ...]' -> RegistrationConfig.
 
     The overrides change one field of one stage each, e.g.
-    ``vrhcf:fast,keypoints.num_keypoints=1500`` (values parsed as Python literals, else kept as
-    strings), so a sweep is a list of method names that the reports keep apart.
+    ``vrhcf:fast,keypoints.num_keypoints=1500`` or ``vrhcf:fast,patches.scales=(1, 2)`` (values
+    parsed as Python literals, else kept as strings; commas inside brackets belong to the
+    value), so a sweep is a list of method names that the reports keep apart.
     """
     import ast
 
     from vrhcf_core.config import ConfigError, RegistrationConfig
     from vrhcf_core.registrar import default_preset
 
-    head, *assignments = spec.split(',')
+    head, *assignments = _split_top_level(spec)
     preset = head.split(':', 1)[1] if ':' in head else default_preset()
     cfg = RegistrationConfig.preset(preset, seed=seed)
     stages: dict[str, dict] = {}
