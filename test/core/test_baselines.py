@@ -58,3 +58,13 @@ def test_vrhcf_spec_overrides_stage_fields():
                 'vrhcf:fast,keypoints.num_keypoints', 'vrhcf:fast,descriptor.precision=fp8'):
         with pytest.raises(ValueError, match='method'):
             parse_vrhcf_spec(bad)
+
+
+def test_vrhcf_spec_values_may_hold_bracketed_tuples():
+    from vrhcf_core.eval.baselines import parse_vrhcf_spec
+
+    cfg = parse_vrhcf_spec('vrhcf:fast,patches.scales=(1, 2.5),keypoints.num_keypoints=900')
+    assert cfg.patches.scales == (1.0, 2.5) and cfg.keypoints.num_keypoints == 900
+    assert parse_vrhcf_spec('vrhcf:fast,patches.scales=[1,3]').patches.scales == (1.0, 3.0)
+    with pytest.raises(ValueError, match='patches.scales'):
+        parse_vrhcf_spec('vrhcf:fast,patches.scales=(1,1)')

@@ -492,3 +492,59 @@ def test_refine_from_an_initial_guess_is_judged_by_the_same_verdict():
     assert not registrar.refine_from(source, target, failed, far).converged
     # too few points after preprocessing: nothing to refine
     assert registrar.refine_from(source[:5], target[:5], failed, near) is None
+
+
+def test_multi_scale_descriptors_stack_one_unit_descriptor_per_patch_radius(monkeypatch):
+    """patches.scales (1, 3): the scale-1 half is the single-scale descriptor / sqrt(2), the
+    other half comes from a 3x larger patch on the cloud coarsened to 3x the side's voxel, and
+    the stacked descriptor is a unit vector."""
+    import vrhcf_core.registrar as registrar_module
+    from vrhcf_core.preprocess import voxel_downsample
+
+    source = kinect_office()
+    base = RegistrationConfig.preset('handcrafted', seed=5)
+    multi = base.with_stage(patches={'scales': [1, 3]})
+    assert multi.patches.scales == (1.0, 3.0)
+    calls = []
+    original = registrar_module.grids_from_config
+
+    def recording(points, centers, patches, voxel_grid, *, rng=None):
+        calls.append((np.array(points), patches.radius_m))
+        return original(points, centers, patches, voxel_grid, rng=rng)
+
+    monkeypatch.setattr(registrar_module, 'grids_from_config', recording)
+    one = Registrar(base).describe(source, side='source')
+    calls.clear()
+    both = Registrar(multi).describe(source, side='source')
+    dim = one.descriptors.shape[1]
+    assert both.descriptors.shape == (len(one.keypoints), 2 * dim)
+    np.testing.assert_array_equal(both.keypoints, one.keypoints)
+    np.testing.assert_allclose(np.linalg.norm(both.descriptors, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(both.descriptors[:, :dim] * math.sqrt(2.0), one.descriptors,
+                               atol=1e-6)
+    assert [radius for _, radius in calls] == pytest.approx([base.patches.radius_m,
+                                                             3.0 * base.patches.radius_m])
+    np.testing.assert_array_equal(calls[0][0], both.points)
+    coarse = voxel_downsample(both.points, 3.0 * base.source_preprocess.voxel_size_m)
+    np.testing.assert_allclose(calls[1][0], coarse, atol=1e-6)
+    assert not np.allclose(both.descriptors[:, dim:], both.descriptors[:, :dim])
+
+
+@pytest.mark.parametrize('scales', [(), (0.0, 1.0), (1.0, 1.0), ('x',), (math.inf,)])
+def test_patch_scales_are_validated_by_name(scales):
+    from vrhcf_core.config import PatchConfig
+
+    with pytest.raises(ConfigError, match='patches.scales'):
+        PatchConfig(scales=scales)
+
+
+def test_fast_registers_a_real_kinect_frame_with_multi_scale_descriptors():
+    rng = np.random.default_rng(9)
+    source = kinect_office()
+    target, T_gt = perturbed_copy(source, rng)
+    source = source[rng.random(len(source)) < 0.7]
+    config = RegistrationConfig.preset('fast').with_stage(patches={'scales': (1.0, 3.0)})
+    result = Registrar(config).register(source, target)
+    re, te = errors(result, T_gt)
+    assert result.converged, result.message
+    assert re < 3.0 and te < 0.08, (re, te)
