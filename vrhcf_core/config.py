@@ -451,6 +451,16 @@ _FAST = RegistrationConfig(
     pose=PoseConfig(method='svd', icp_refine=True),
 )
 
+# Two patch radii per keypoint, r and 3 r (`PatchConfig.scales`), for `fast`, `lite` and
+# `outdoor`: chosen on the validation split of the real scans (`vrhcf eval --dataset scans
+# --split validation`, MODEL_CARD.md 'multi-scale descriptors'), fast's RR on the LiDAR-like
+# pairs (53) 30.2 -> 49.1 % and on the density / SfM-like ones (54) 64.8 -> 77.8 %, lite's on
+# all four variants (71) 53.5 -> 64.8 %, outdoor's on street-scale pairs (30) 60.0 -> 70.0 %;
+# (1, 2): 34.0 %, (1, 2, 4): 50.9 %, (1, 3, 5): 52.8 % on the LiDAR-like pairs for 1.5x the
+# time of (1, 3). The network is the single-scale one, applied to both patches.
+MULTI_SCALE = (1.0, 3.0)
+
+
 def scaled(config: RegistrationConfig, factor: float, *, name: str) -> RegistrationConfig:
     """`config` with every length multiplied by `factor`: voxels, keypoint spacing, patch
     radius, the consistency / inlier / NMS / ICP / overlap thresholds.
@@ -515,7 +525,7 @@ PRESETS: dict[str, RegistrationConfig] = {
                                sigma_d_m=0.1, max_candidates=0),
         pose=PoseConfig(method='svd'),
     ),
-    'fast': _FAST,
+    'fast': replace(_FAST, patches=replace(_FAST.patches, scales=MULTI_SCALE)),
     # The grid itself as descriptor needs no weights. Whole-sphere normalization: MSN counted
     # from the centre divides the sparse inner shells by their own small mass, and their
     # sampling noise then weighs as much as the whole sphere in a flat descriptor (held-out
@@ -533,7 +543,8 @@ PRESETS: dict[str, RegistrationConfig] = {
     # Keypoints off the road (`keypoints.ground_band_m` 0.3 m): on the street-scale validation
     # pairs (45) RR 68.9 % against 66.7 % with the road in (0.6 m: 66.7 %, 1.0 m: 51.1 %).
     'outdoor': scaled(_FAST, 5.0, name='outdoor').with_stage(
-        keypoints={'num_keypoints': 2000, 'ground_band_m': 0.3}),
+        keypoints={'num_keypoints': 2000, 'ground_band_m': 0.3},
+        patches={'scales': MULTI_SCALE}),
     # `fast` with a network a third of the cost on a CPU without bf16 / AMX units: 3D channels
     # 1-4-8-16, 2D 16-16, trained by distillation from `fast`'s weights on `fast`'s data
     # (`vrhcf train --preset lite --distill-from vrhcf_core/weights/fast.safetensors`,
@@ -543,5 +554,6 @@ PRESETS: dict[str, RegistrationConfig] = {
     # registration took 0.16-0.19 s against 0.20 s at 0.12 (docs/performance.md)
     'lite': replace(_FAST, name='lite',
                     keypoints=replace(_FAST.keypoints, spacing_m=0.14),
+                    patches=replace(_FAST.patches, scales=MULTI_SCALE),
                     network=replace(_FAST.network, channels_3d=(4, 8, 16), channels_2d=(16, 16))),
 }
