@@ -454,11 +454,12 @@ _FAST = RegistrationConfig(
 # Two patch radii per keypoint, r and 3 r (`PatchConfig.scales`), for `fast` and `outdoor`
 # (not `lite`, the AVX2 CPUs' speed preset: the second patch doubles its network's work):
 # chosen on the validation split of the real scans (`vrhcf eval --dataset scans
-# --split validation`, MODEL_CARD.md 'multi-scale descriptors'), fast's RR on the LiDAR-like
-# pairs (53) 30.2 -> 49.1 % and on the density / SfM-like ones (54) 64.8 -> 77.8 %, lite's on
-# all four variants (71) 53.5 -> 64.8 % (measured, not taken), outdoor's on street-scale pairs (30) 60.0 -> 70.0 %;
-# (1, 2): 34.0 %, (1, 2, 4): 50.9 %, (1, 3, 5): 52.8 % on the LiDAR-like pairs for 1.5x the
-# time of (1, 3). The network is the single-scale one, applied to both patches.
+# --split validation`, MODEL_CARD.md 'Multi-scale descriptors'): fast's RR on the LiDAR-like
+# pairs (53) 30.2 -> 49.1 % and on the density / SfM-like ones (54) 64.8 -> 77.8 %, outdoor's
+# on street-scale pairs (30) 60.0 -> 70.0 % (lite's on all four variants (71) 53.5 -> 64.8 %,
+# measured, not taken); (1, 2): 34.0 %, (1, 2, 4): 50.9 %, (1, 3, 5): 52.8 % on the LiDAR-like
+# pairs for 1.5x the time of (1, 3). The network is the single-scale one, applied to both
+# patches. On the held-out scans the gain did not carry indoors (the card has the figures).
 MULTI_SCALE = (1.0, 3.0)
 
 

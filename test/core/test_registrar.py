@@ -501,8 +501,8 @@ def test_multi_scale_descriptors_stack_one_unit_descriptor_per_patch_radius(monk
     """patches.scales (1, 3): the scale-1 half is the single-scale descriptor / sqrt(2), the
     other half comes from a 3x larger patch on the cloud coarsened to 3x the side's voxel, and
     the stacked descriptor is a unit vector."""
-    import vrhcf_core.registrar as registrar_module
     from vrhcf_core.preprocess import voxel_downsample
+    import vrhcf_core.registrar as registrar_module
 
     source = kinect_office()
     base = RegistrationConfig.preset('handcrafted', seed=5)
