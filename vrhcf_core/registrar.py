@@ -250,8 +250,9 @@ class Registrar:
         warm.register(source, target)
 
     def grids(self, points: np.ndarray, *, side: str) -> np.ndarray:
-        """The normalized spherical grids (K, R, Lat, Lon) float32 that `describe(points,
-        side=side)` gives the network, without running it."""
+        """The normalized spherical grids (S x K, R, Lat, Lon) float32 that `describe(points,
+        side=side)` gives the network, without running it (S = len(patches.scales), the
+        scales' grids one after the other)."""
         grids = []
 
         def keep(side_grids: np.ndarray) -> np.ndarray:  # the network, not run
@@ -479,7 +480,9 @@ class Registrar:
 
     def _describe(self, points, centers, rng, timings, network, *,
                   voxel_m: float = 0.0) -> np.ndarray:
-        """Descriptors (K, D) of `centers` in `points`; adds the stages' times to `timings`."""
+        """Descriptors (K, S x D) of `centers` in `points` (S = len(patches.scales)); adds the
+        stages' times to `timings`. `voxel_m`: the side's preprocessing voxel; a patch of
+        factor f > 1 is taken on the cloud voxel-downsampled at f x voxel_m (0: on `points`)."""
         vg, pc = self.config.voxel_grid, self.config.patches
         if self.config.descriptor.kind == 'fpfh':  # the 'w/o SV' ablation: a point descriptor
             start = time.perf_counter()
