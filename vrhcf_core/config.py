@@ -451,15 +451,13 @@ _FAST = RegistrationConfig(
     pose=PoseConfig(method='svd', icp_refine=True),
 )
 
-# Two patch radii per keypoint, r and 3 r (`PatchConfig.scales`), for `fast` and `outdoor`
-# (not `lite`, the AVX2 CPUs' speed preset: the second patch doubles its network's work):
-# chosen on the validation split of the real scans (`vrhcf eval --dataset scans
-# --split validation`, MODEL_CARD.md 'Multi-scale descriptors'): fast's RR on the LiDAR-like
-# pairs (53) 30.2 -> 49.1 % and on the density / SfM-like ones (54) 64.8 -> 77.8 %, outdoor's
-# on street-scale pairs (30) 60.0 -> 70.0 % (lite's on all four variants (71) 53.5 -> 64.8 %,
-# measured, not taken); (1, 2): 34.0 %, (1, 2, 4): 50.9 %, (1, 3, 5): 52.8 % on the LiDAR-like
-# pairs for 1.5x the time of (1, 3). The network is the single-scale one, applied to both
-# patches. On the held-out scans the gain did not carry indoors (the card has the figures).
+# Two patch radii per keypoint, r and 3 r (`PatchConfig.scales`), for `outdoor`: on the
+# street-scale validation pairs (30) RR 60.0 -> 70.0 %, held out (21) 42.9 -> 52.4 %
+# (MODEL_CARD.md, 'Multi-scale descriptors'). Measured for `fast` and not taken: the validation
+# split's indoor pairs gained (107: 47.7 -> 63.6 %), but the held-out scans did not (72: 62.5 %
+# both), `vrhcf bench` lost 2 of 48 pairs (85.4 -> 81.2 %) and the median time was 1.75x;
+# `lite` likewise (validation 53.5 -> 64.8 %), the AVX2 CPUs' speed preset. The network is the
+# single-scale one, applied to both patches.
 MULTI_SCALE = (1.0, 3.0)
 
 
@@ -527,7 +525,7 @@ PRESETS: dict[str, RegistrationConfig] = {
                                sigma_d_m=0.1, max_candidates=0),
         pose=PoseConfig(method='svd'),
     ),
-    'fast': replace(_FAST, patches=replace(_FAST.patches, scales=MULTI_SCALE)),
+    'fast': _FAST,
     # The grid itself as descriptor needs no weights. Whole-sphere normalization: MSN counted
     # from the centre divides the sparse inner shells by their own small mass, and their
     # sampling noise then weighs as much as the whole sphere in a flat descriptor (held-out

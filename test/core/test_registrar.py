@@ -254,7 +254,9 @@ def test_scaled_multiplies_every_length_and_nothing_else():
         assert getattr(big, stage) == getattr(fast, stage)
     assert big.keypoints.num_keypoints == fast.keypoints.num_keypoints
     outdoor = RegistrationConfig.preset('outdoor')
-    assert replace(outdoor, keypoints=big.keypoints) == scaled(fast, 5.0, name='outdoor')
+    assert replace(outdoor, keypoints=big.keypoints,
+                   patches=big.patches) == scaled(fast, 5.0, name='outdoor')
+    assert outdoor.patches == replace(big.patches, scales=(1.0, 3.0))  # r and 3 r
     assert outdoor.keypoints.num_keypoints == 2000 and outdoor.keypoints.ground_band_m == 0.3
     assert fast.keypoints.ground_band_m == 0.0  # indoors the largest plane may be a wall
     with pytest.raises(ConfigError, match='factor'):
@@ -262,16 +264,14 @@ def test_scaled_multiplies_every_length_and_nothing_else():
 
 
 def test_lite_preset_is_fast_with_a_smaller_network_and_sparser_keypoints():
-    """`lite` differs from `fast` in the network's widths, the keypoint spacing (chosen on the
-    validation split, vrhcf_core/config.py) and its single patch radius only; every other
-    stage, the grid included (its weights were distilled on `fast`'s grids), is `fast`'s."""
+    """`lite` differs from `fast` in the network's widths and the keypoint spacing only (the
+    spacing chosen on the validation split, vrhcf_core/config.py); every other stage, the
+    grid included (its weights were distilled on `fast`'s grids), is `fast`'s."""
     fast, lite = RegistrationConfig.preset('fast'), RegistrationConfig.preset('lite')
     assert (lite.network.channels_3d, lite.network.channels_2d) == ((4, 8, 16), (16, 16))
     assert lite.keypoints.spacing_m == 0.14 > fast.keypoints.spacing_m
-    assert replace(lite, name='fast', network=fast.network, keypoints=fast.keypoints,
-                   patches=fast.patches) == fast
-    # one patch radius: the second (fast's 3 r) would double the network's work on AVX2 CPUs
-    assert lite.patches == replace(fast.patches, scales=(1.0,))
+    assert replace(lite, name='fast', network=fast.network, keypoints=fast.keypoints) == fast
+    assert fast.patches.scales == (1.0,)  # one patch radius (two: `outdoor`)
 
 
 def test_outdoor_preset_registers_a_street_sized_scene_with_the_fast_weights():
