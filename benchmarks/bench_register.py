@@ -7,6 +7,8 @@
     .venv/bin/python benchmarks/bench_register.py correspondences --root SCANS [--budget 1000]
     .venv/bin/python benchmarks/bench_register.py street SCAN.npy [SCAN.npy ...] [--copies 3]
     .venv/bin/python benchmarks/bench_register.py diagnose --preset fast --pairs 8
+    .venv/bin/python benchmarks/bench_register.py matches --root SCANS --split validation \
+        --variants lidar --scales 1 2 1,3 --both-signs
 
 SCANS is a directory of real scans (`vrhcf eval --dataset scans` reads the same: the held-out
 split of `vrhcf_core/eval/scans.py` by default). A pair succeeds when RE <= 15 deg and
@@ -75,6 +77,15 @@ benchmark) it prints what each stage leaves under the ground truth:
 
 Its summary gives the fitness range of correct and of wrong results (the evidence for
 `AcceptanceConfig.min_fitness`) and how many wrong results would still be accepted.
+
+`matches`: how well the descriptors find true partners, before any matching or filtering. On
+the real-scan pairs of `--split` / `--variants`, for each `--scales` option (comma-separated
+factors, `patches.scales` of `--preset`), the share of source keypoints with a target keypoint
+within `--radius` of their true position whose nearest target descriptor is such a keypoint
+(top-1), averaged over pairs. `--both-signs` adds, for one radius, the top-1 when each source
+descriptor is compared with both z signs of every target frame (the target's grids reversed in
+latitude and longitude, a 180 deg turn of the frame about its x axis) and the nearer one counts:
+what a perfect z-sign disambiguation could gain at most.
 """
 from __future__ import annotations
 
@@ -455,6 +466,65 @@ def diagnose(args) -> int:
     return 0
 
 
+def _top1(distance: np.ndarray, partners: list, has: np.ndarray) -> float:
+    """Share of the rows with a partner whose least `distance` column is one of them."""
+    nearest = np.argmin(distance, axis=1)
+    return float(np.mean([nearest[i] in partners[i] for i in np.flatnonzero(has)]))
+
+
+def matches(args) -> int:
+    """Top-1 true-partner rate of the descriptors per patch-scale option (and both z signs)."""
+    from scipy.spatial import cKDTree
+
+    from vrhcf_core import Registrar, RegistrationConfig
+    from vrhcf_core.eval.scans import ScanDataset
+    from vrhcf_core.transforms import apply_transform
+
+    base = RegistrationConfig.preset(args.preset, seed=args.seed)
+    options = [tuple(float(v) for v in text.split(',')) for text in args.scales]
+    registrars = {o: Registrar(base.with_stage(patches={'scales': o})) for o in options}
+    rates: dict[str, list[float]] = {}
+    dataset = ScanDataset(args.root, split=args.split, variants=args.variants.split(','),
+                          pairs_per_scan=args.pairs_per_scan, seed=args.seed)
+    for lazy in dataset:
+        try:
+            pair = lazy.build()
+        except RuntimeError as exc:  # no pair in the overlap range: as vrhcf eval, left out
+            print(f'{lazy.name}: not built ({exc})', file=sys.stderr)
+            continue
+        row = {}
+        for option, registrar in registrars.items():
+            source = registrar.describe(pair.source, side='source')
+            target = registrar.describe(pair.target, side='target')
+            moved = apply_transform(source.keypoints.astype(np.float64), pair.T_target_source)
+            tree = cKDTree(target.keypoints)
+            partners = tree.query_ball_point(moved, args.radius)
+            has = np.array([len(p) > 0 for p in partners])
+            if has.sum() < args.min_partners:
+                break
+
+            distance = -source.descriptors @ target.descriptors.T  # unit rows: same order
+            row[','.join(f'{v:g}' for v in option)] = _top1(distance, partners, has)
+            if args.both_signs and len(option) == 1:
+                grids = registrar.grids(pair.target, side='target')  # the same keypoints
+                flipped = registrar.extractor(np.ascontiguousarray(grids[:, :, ::-1, ::-1]))
+                row['both signs'] = _top1(np.minimum(distance, -source.descriptors @ flipped.T),
+                                          partners, has)
+        if len(row) < len(registrars):
+            print(f'{pair.name}: fewer than {args.min_partners} keypoints with a partner, '
+                  f'left out', file=sys.stderr)
+            continue
+        for key, value in row.items():
+            rates.setdefault(key, []).append(value)
+        print(pair.name, ' '.join(f'{k}: {v:.3f}' for k, v in row.items()), file=sys.stderr,
+              flush=True)
+    pairs = len(next(iter(rates.values()), []))
+    print(f'{args.preset}, {args.split} {args.variants}, {pairs} pairs: mean top-1 '
+          + ', '.join(f'{k if k == "both signs" else f"scales ({k})"} {100 * np.mean(v):.1f} %'
+                      for k, v in rates.items()))
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     main_parser = argparse.ArgumentParser(
         description=__doc__.splitlines()[0],
@@ -523,11 +593,27 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--weights', default=None)
     p.add_argument('--threads', type=int, default=1)
     p.add_argument('--quiet', action='store_true', help='summary only')
+
+    p = sub.add_parser('matches', help="descriptors' true-partner top-1 per patch scale")
+    p.add_argument('--root', required=True, help='directory of real scans')
+    p.add_argument('--split', default='validation', choices=SPLITS)
+    p.add_argument('--variants', default='lidar')
+    p.add_argument('--pairs-per-scan', type=int, default=3)
+    p.add_argument('--preset', default='fast')
+    p.add_argument('--scales', nargs='+', default=['1', '2', '1,3'],
+                   help='patches.scales options, each comma-separated factors')
+    p.add_argument('--both-signs', action='store_true',
+                   help='also one radius matched against both z signs of the target frames')
+    p.add_argument('--radius', type=float, default=0.1,
+                   help='a target keypoint this close to the true position is a partner (m)')
+    p.add_argument('--min-partners', type=int, default=5)
+    p.add_argument('--seed', type=int, default=0)
     return main_parser
 
 
 COMMANDS = {'compare': compare, 'stages': stages, 'keypoints': keypoints,
-            'correspondences': correspondences, 'street': street, 'diagnose': diagnose}
+            'correspondences': correspondences, 'street': street, 'diagnose': diagnose,
+            'matches': matches}
 
 
 def main(argv: list[str] | None = None) -> int:
