@@ -542,9 +542,13 @@ PRESETS: dict[str, RegistrationConfig] = {
     # pairs of themselves (30) RR and accepted results were those of 3000 in 0.6x the time.
     # Keypoints off the road (`keypoints.ground_band_m` 0.3 m): on the street-scale validation
     # pairs (45) RR 68.9 % against 66.7 % with the road in (0.6 m: 66.7 %, 1.0 m: 51.1 %).
+    # SCG temperature 0.02 (fast: 0.1): a street's patches look more alike than a room's, and
+    # at 0.1 the dual softmax was nearly flat over them; on the same validation pairs RR 71.1 %
+    # at 0.1, 77.8 / 84.4 / 88.9 / 88.9 / 84.4 % at 0.07 / 0.05 / 0.03 / 0.02 / 0.01
+    # (MODEL_CARD.md, outdoor section).
     'outdoor': scaled(_FAST, 5.0, name='outdoor').with_stage(
         keypoints={'num_keypoints': 2000, 'ground_band_m': 0.3},
-        patches={'scales': MULTI_SCALE}),
+        patches={'scales': MULTI_SCALE}, matching={'temperature': 0.02}),
     # `fast` with a network a third of the cost on a CPU without bf16 / AMX units: 3D channels
     # 1-4-8-16, 2D 16-16, trained by distillation from `fast`'s weights on `fast`'s data
     # (`vrhcf train --preset lite --distill-from vrhcf_core/weights/fast.safetensors`,
