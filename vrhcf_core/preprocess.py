@@ -21,8 +21,14 @@ import numpy as np
 
 from vrhcf_core.errors import VrhcfError
 
-__all__ = ['InputError', 'as_generator', 'sanitize_points', 'preprocess_cloud', 'voxel_downsample',
-           'voxel_downsample_attributes']
+__all__ = ['STREET_EXTENT_M', 'InputError', 'as_generator', 'is_street_scale', 'sanitize_points',
+           'preprocess_cloud', 'voxel_downsample', 'voxel_downsample_attributes']
+
+# A cloud is street-scale when the 90th percentile of its points' distances from its median
+# point is above this, i.e. more than a tenth of it lies farther away (car LiDARs, a factory
+# hall; a room scan or a depth camera's view lies well within it): the clouds the `outdoor`
+# preset is made for (vrhcf_core/eval/scans.py makes its pairs so).
+STREET_EXTENT_M = 8.0
 
 
 class InputError(VrhcfError):
@@ -98,6 +104,16 @@ def sanitize_points(points: Any, *, name: str = 'points') -> np.ndarray:
     if not finite.all():
         xyz = xyz[finite]
     return np.ascontiguousarray(xyz)
+
+
+def is_street_scale(points: np.ndarray) -> bool:
+    """Whether the 90th percentile of the distances of `points` (N, 3, metres) from their
+    median point is above STREET_EXTENT_M (False for an empty cloud)."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) == 0:
+        return False
+    spread = np.linalg.norm(points - np.median(points, axis=0), axis=1)
+    return float(np.percentile(spread, 90.0)) > STREET_EXTENT_M
 
 
 def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:

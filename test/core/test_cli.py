@@ -45,6 +45,35 @@ def test_register_writes_contracted_json_and_plot(pair_files, capsys):
     assert plot.stat().st_size > 20_000 and plot.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
 
 
+def test_register_says_when_street_scale_clouds_meet_a_room_sized_preset(pair_files, tmp_path,
+                                                                         capsys):
+    """Both clouds street-scale (the Kinect pair made 12x larger: over a tenth of the
+    points beyond 8 m of the median) under a room-sized preset: one line on stderr names
+    `--preset outdoor`; the room pair itself, and the street pair under `outdoor`'s patch
+    radius, get none."""
+    from vrhcf_core.preprocess import is_street_scale
+
+    source = np.load(pair_files / 'source.npy')[::40]
+    target = np.loadtxt(pair_files / 'target.xyz')[::40]
+    assert not is_street_scale(source) and not is_street_scale(target)
+    np.save(tmp_path / 'big_source.npy', 12.0 * source)
+    np.save(tmp_path / 'big_target.npy', 12.0 * target)
+    assert is_street_scale(12.0 * source) and is_street_scale(12.0 * target)
+    assert not is_street_scale(np.zeros((0, 3)))
+    big = [str(tmp_path / 'big_source.npy'), str(tmp_path / 'big_target.npy')]
+    room = [str(tmp_path / 'room_source.npy'), str(tmp_path / 'room_target.npy')]
+    np.save(room[0], source)
+    np.save(room[1], target)
+    for files, extra, hinted in ((big, [], True), (room, [], False),
+                                 (big, ['--set', 'patches.radius_m=1.75'], False)):
+        code = main(['register', *files, '--preset', 'handcrafted', *extra])
+        assert code == 0
+        err = capsys.readouterr().err
+        assert ('--preset outdoor is made for them' in err) == hinted, (files, extra, err)
+        if hinted:
+            assert "preset 'handcrafted' describes 0.35 m patches" in err
+
+
 @pytest.mark.parametrize('content, message', [
     (None, 'no such file'),
     ('', 'empty'),

@@ -19,8 +19,9 @@ EXIT_BAD_INPUT = 2
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--preset', default=None,
-                        help='fast | outdoor | paper | handcrafted (default: fast when its '
-                             'weights are shipped, else handcrafted)')
+                        help="fast | lite | outdoor | paper | handcrafted (default: this "
+                             "machine's, as `vrhcf info` prints it: fast where its bf16 twin "
+                             "runs or on a GPU, else lite; name outdoor for street-scale clouds)")
     parser.add_argument('--config', default=None, metavar='FILE',
                         help='YAML/JSON overrides of the preset: {stage: {field: value}} or '
                              '{"stage.field": value} (RegistrationConfig field names)')
@@ -117,6 +118,23 @@ def _read_overrides(path: str) -> dict:
     return data
 
 
+def _scale_hint(source, target, config) -> str:
+    """A line for stderr when both clouds are street-scale and the configuration is sized for
+    rooms (its patch radius below `outdoor`'s), else ''. Room-sized patches on a street scan
+    see too little of it: `fast` on street pairs was wrong (RE 158 deg) and rejected
+    (docs/performance.md, street scale)."""
+    from vrhcf_core.config import RegistrationConfig
+    from vrhcf_core.preprocess import STREET_EXTENT_M, is_street_scale
+
+    outdoor = RegistrationConfig.preset('outdoor').patches.radius_m
+    if config.patches.radius_m >= outdoor or not (is_street_scale(source)
+                                                  and is_street_scale(target)):
+        return ''
+    return (f'note: both clouds are street-scale (over a tenth of their points beyond '
+            f'{STREET_EXTENT_M:g} m of their median) and preset {config.name!r} describes '
+            f'{config.patches.radius_m:g} m patches; --preset outdoor is made for them')
+
+
 def _register(args) -> int:
     from vrhcf_core.eval.metrics import RESULT_JSON_NAMES, pair_record
     from vrhcf_core.io import read_matrix, read_point_cloud
@@ -135,6 +153,9 @@ def _register(args) -> int:
         return _fail(str(exc))
     print(f'registering {len(source)} -> {len(target)} points with preset '
           f'{registrar.config.name!r} on {registrar.device}', file=sys.stderr)
+    hint = _scale_hint(source, target, registrar.config)
+    if hint:
+        print(hint, file=sys.stderr)
     result = registrar.register(source, target)
     report = result.summary()
     report['num_correspondences'] = int(result.num_correspondences)

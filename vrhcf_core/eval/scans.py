@@ -40,11 +40,12 @@ two variants of itself:
 
 Each pair is deterministic per (scan name, variant, index, seed) and built when loaded.
 
-Street scale: a scan whose points lie mostly beyond STREET_EXTENT_M of its median (car LiDARs,
-a factory hall) is made pairs at 1 / STREET_SCALE (5) of its size and scaled back, so every
-room-sized length above (voxels, holes, crops, the 0.1 m overlap radius, the 1 m motion) is 5x
-longer, as the `outdoor` preset is `fast` with every length x5; sensor noise and blind zones
-stay in metres. Training mines such pairs at 1 / 5 (`vrhcf_core/training/mining.py`).
+Street scale: a scan with over a tenth of its points beyond `preprocess.STREET_EXTENT_M` (8 m)
+of its median (car LiDARs, a factory hall; `preprocess.is_street_scale`) is made pairs at
+1 / STREET_SCALE (5) of its size and scaled back, so every room-sized length above (voxels,
+holes, crops, the 0.1 m overlap radius, the 1 m motion) is 5x longer, as the `outdoor` preset
+is `fast` with every length x5; sensor noise and blind zones stay in metres. Training mines such
+pairs at 1 / 5 (`vrhcf_core/training/mining.py`).
 
 Split: whole scans, never parts of one, are held out for evaluation (`HELDOUT_SCANS`); scans of
 the same place are kept on one side. Training (`vrhcf train --real DIR`) only ever reads the
@@ -66,7 +67,7 @@ from vrhcf_core.accumulate import SweepAccumulator
 from vrhcf_core.eval.datasets import DatasetError, read_point_cloud
 from vrhcf_core.eval.pair_protocol import InMemoryPair
 from vrhcf_core.pose import _neighbourhood_spread
-from vrhcf_core.preprocess import voxel_downsample
+from vrhcf_core.preprocess import is_street_scale, voxel_downsample
 from vrhcf_core.sim.overlap import check_overlap_range, measure_overlap
 from vrhcf_core.sim.sensors import LivoxLidar, SpinningLidar
 from vrhcf_core.transforms import apply_transform, inverse_transform, random_transform
@@ -92,12 +93,12 @@ RIG_OVERLAP = (0.15, 0.45)  # a side LiDAR sees about a third of what the roof o
 RIG_SWEEP_VOXEL_M = 0.05  # the side sweeps' accumulation grid (`sweeps` > 1)
 BASE_VOXEL_M = 0.01  # every scan is brought to this grid first (bounds the cost)
 MAX_SCAN_POINTS = 150_000
-# Street-scale scans (90 % of the points farther than STREET_EXTENT_M from the scan's median)
-# are made pairs at 1 / STREET_SCALE of their size and scaled back: the room-sized
-# degradations (voxels, holes, overlap radius, the source's motion) then grow with them, as
-# the `outdoor` preset is `fast` with every length x STREET_SCALE.
+# Street-scale scans (`preprocess.is_street_scale`: over a tenth of the points farther than
+# `preprocess.STREET_EXTENT_M` from the scan's median) are made pairs at 1 / STREET_SCALE of
+# their size and scaled back: the room-sized degradations (voxels, holes, overlap radius, the
+# source's motion) then grow with them, as the `outdoor` preset is `fast` with every length
+# x STREET_SCALE.
 STREET_SCALE = 5.0
-STREET_EXTENT_M = 8.0
 
 # Held out for evaluation, never trained or tuned on (the shared real_scans/ and kinect_pcl/
 # sets; see their README for sensors and licences). One place per line: scans of one place
@@ -183,9 +184,8 @@ def load_scan(path: Path) -> np.ndarray:
 
 
 def length_scale(scan: np.ndarray) -> float:
-    """STREET_SCALE for a street-scale scan (N, 3, metres), else 1.0 (see STREET_EXTENT_M)."""
-    spread = np.linalg.norm(scan - np.median(scan, axis=0), axis=1)
-    return STREET_SCALE if float(np.percentile(spread, 90.0)) > STREET_EXTENT_M else 1.0
+    """STREET_SCALE for a street-scale scan (N, 3, metres), else 1.0 (`is_street_scale`)."""
+    return STREET_SCALE if is_street_scale(scan) else 1.0
 
 
 def _thin_to_overlap_points(source: np.ndarray, target: np.ndarray, budget: int,
