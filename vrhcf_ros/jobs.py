@@ -18,6 +18,7 @@ from typing import Any
 
 from msg_adapters import ERROR, NS_PER_S, OK
 from vrhcf_core.preprocess import InputError
+from vrhcf_core.registrar import street_scale_note
 from vrhcf_ros.inputs import InputRejected
 from vrhcf_ros.memory import trim_heap
 from vrhcf_ros.pairing import Pair
@@ -54,6 +55,8 @@ class PairJobs:
     """Counts an input cloud found unusable when decoded: (side, reason key, detail)."""
     # one accepted result's outputs go out together when several registrations are in flight
     publish_lock: threading.Lock = field(default_factory=threading.Lock)
+    # (source frame, target frame) whose clouds' scale was checked against the preset
+    scale_checked: set = field(default_factory=set)
 
     def dropped(self, job: Job) -> None:
         """A newer job replaced ``job`` in a pipeline slot."""
@@ -144,6 +147,21 @@ class PairJobs:
         self.throttle.warn('registration_input', f'pair rejected by the registrar: {error}')
         return f'input rejected by the registrar: {error}'
 
+    def _check_scale(self, source, target) -> None:
+        """Once per pair of frames: warn (log and diagnostics) when the preset's patches are
+        room-sized and both clouds street-scale; the registration goes on as configured."""
+        key = (source.frame_id, target.frame_id)
+        config = getattr(self.registrar, 'config', None)
+        if key in self.scale_checked or config is None:
+            return
+        self.scale_checked.add(key)
+        note = street_scale_note(source.xyz, target.xyz, config)
+        if note:
+            with self.stats_lock:
+                self.stats.scale_note = f'{source.frame_id} -> {target.frame_id}: {note}'
+            self.throttle.warn('scale', f'{source.frame_id} -> {target.frame_id}: {note}; '
+                               f'set the parameter preset: outdoor')
+
     def _register(self, job: Job) -> tuple[bool, str]:
         """Register one pair and publish what passes the gate; returns (success, summary)."""
         if self.outputs.closed:
@@ -153,6 +171,7 @@ class PairJobs:
             return False, rejected
         values = self.values()
         source, target = job.pair.source, job.pair.target
+        self._check_scale(source, target)
         self.lifecycle.ensure_prior(target.frame_id, source.frame_id, values)
         try:
             outcome = self.estimator.register(source, target, values, features=job.features)

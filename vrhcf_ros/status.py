@@ -101,6 +101,9 @@ class RegistrationStats:
     # from the arrival of the pair's later cloud to the start of its registration (the worker
     # was busy with an earlier pair meanwhile)
     last_wait_s: float = math.nan
+    # why the preset does not suit the clouds ('' when it does; vrhcf_core.registrar.
+    # street_scale_note), found on the first pair of each pair of frames
+    scale_note: str = ''
 
     def record(self, outcome: Any, *, describe_s: float = 0.0, wait_s: float = math.nan) -> None:
         """Count one registration (an estimator Outcome); ``describe_s``: the time its clouds'
@@ -170,6 +173,7 @@ def registration_status(name: str, snapshot: RegistrationStats, *,
             values[f'{prefix}.{key}'] = counts[key]
     values['last_error'] = s.last_error
     values['prior'] = s.prior
+    values['scale_note'] = s.scale_note
     estimate = s.calibration
     if s.mode == 'calibrate' or estimate is not None:
         values.update(calibration_values(estimate))
@@ -202,6 +206,9 @@ def registration_status(name: str, snapshot: RegistrationStats, *,
                      f'{s.last_registration_s:.2f} s)')
     elif s.mode == 'on_demand' and s.pairs:
         parts.append('on_demand: call ~/register to register the latest pair')
+    if s.scale_note:
+        level = max(level, WARN)
+        parts.append(f'{s.scale_note} (parameter preset: outdoor)')
     silent_s = s.since_accepted_s if s.accepted else s.uptime_s
     if (s.mode != 'on_demand' and s.pairs and s.max_time_without_accept_s > 0.0
             and silent_s > s.max_time_without_accept_s):

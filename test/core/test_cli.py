@@ -69,9 +69,32 @@ def test_register_says_when_street_scale_clouds_meet_a_room_sized_preset(pair_fi
         code = main(['register', *files, '--preset', 'handcrafted', *extra])
         assert code == 0
         err = capsys.readouterr().err
-        assert ('--preset outdoor is made for them' in err) == hinted, (files, extra, err)
+        assert ('preset outdoor is made for them (--preset outdoor)' in err) == hinted, (
+            files, extra, err)
         if hinted:
             assert "preset 'handcrafted' describes 0.35 m patches" in err
+
+
+def test_register_takes_outdoor_for_street_scale_clouds_unless_a_preset_is_named(
+        pair_files, tmp_path, capsys):
+    """No --preset: two street-scale clouds are registered with `outdoor` (said on stderr, and
+    in result.json's config); a room pair keeps the machine's default; a named preset wins."""
+    from vrhcf_core.registrar import default_preset
+
+    source = np.load(pair_files / 'source.npy')[::40]
+    target = np.loadtxt(pair_files / 'target.xyz')[::40]
+    files = {}
+    for name, scale in (('big', 12.0), ('room', 1.0)):
+        files[name] = [str(tmp_path / f'{name}_{side}.npy') for side in ('source', 'target')]
+        np.save(files[name][0], scale * source)
+        np.save(files[name][1], scale * target)
+    for name, extra, preset in (('big', [], 'outdoor'), ('room', [], default_preset()),
+                                ('big', ['--preset', 'lite'], 'lite')):
+        out = tmp_path / f'{name}_{preset}.json'
+        assert main(['register', *files[name], *extra, '--output', str(out)]) == 0
+        err = capsys.readouterr().err
+        assert json.loads(out.read_text())['config']['name'] == preset, (name, extra)
+        assert (': preset outdoor (name --preset' in err) == (name == 'big' and not extra), err
 
 
 @pytest.mark.parametrize('content, message', [

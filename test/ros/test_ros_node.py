@@ -32,7 +32,7 @@ from ros_support import (
 from sensor_msgs.msg import PointCloud2, PointField
 from visualization_msgs.msg import Marker, MarkerArray
 
-from msg_adapters import transform_to_matrix
+from msg_adapters import WARN, transform_to_matrix
 from vrhcf_core.config import AcceptanceConfig
 from vrhcf_ros import params
 from vrhcf_ros.estimator import verdict
@@ -112,6 +112,25 @@ def test_transform_markers_diagnostics(rng):
             assert key in values, key
         assert values['last_inliers'] == '80' and float(values['last_fitness']) == 0.9
         assert 0.0 <= float(values['last_latency_s']) < 10.0
+        assert values['scale_note'] == ''  # room-sized clouds under a room-sized preset
+
+
+def test_street_scale_clouds_under_a_room_sized_preset_are_a_warning(rng):
+    """Clouds 40 m across (over a tenth of their points beyond 8 m of the median) under the
+    default, room-sized preset: the node still registers and publishes, and its registration
+    status says WARN, naming the frames and `preset: outdoor`."""
+    registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
+    with running(registrar_factory=factory_for(registrar)) as (under_test, peer):
+        source_pub, target_pub, transforms = setup_io(peer, under_test)
+        source = rng.uniform(-20.0, 20.0, (500, 3)).astype(np.float32)
+        target = (source @ T_TARGET_SOURCE[:3, :3].T + T_TARGET_SOURCE[:3, 3]).astype(np.float32)
+        publish_pair(peer, source_pub, target_pub, source, target)
+        assert peer.wait_for(lambda: len(transforms) == 1, 15.0)
+        level, message, values = under_test.node.diagnostics_values()
+        assert level == WARN, message
+        assert f'{SOURCE_FRAME} -> {TARGET_FRAME}: both clouds are street-scale' in message
+        assert 'parameter preset: outdoor' in message
+        assert values['scale_note'].startswith(f'{SOURCE_FRAME} -> {TARGET_FRAME}')
 
 
 def test_quality_gate_keeps_last_good_transform(rng):

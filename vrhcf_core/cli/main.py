@@ -19,9 +19,10 @@ EXIT_BAD_INPUT = 2
 
 def _add_common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--preset', default=None,
-                        help="fast | lite | outdoor | paper | handcrafted (default: this "
-                             "machine's, as `vrhcf info` prints it: fast where its bf16 twin "
-                             "runs or on a GPU, else lite; name outdoor for street-scale clouds)")
+                        help="fast | lite | outdoor | paper | handcrafted (default: outdoor when "
+                             "both clouds are street-scale, else this machine's, as `vrhcf "
+                             "info` prints it: fast where its bf16 twin runs or on a GPU, "
+                             "else lite)")
     parser.add_argument('--config', default=None, metavar='FILE',
                         help='YAML/JSON overrides of the preset: {stage: {field: value}} or '
                              '{"stage.field": value} (RegistrationConfig field names)')
@@ -118,21 +119,10 @@ def _read_overrides(path: str) -> dict:
     return data
 
 
-def _scale_hint(source, target, config) -> str:
-    """A line for stderr when both clouds are street-scale and the configuration is sized for
-    rooms (its patch radius below `outdoor`'s), else ''. Room-sized patches on a street scan
-    see too little of it: `fast` on street pairs was wrong (RE 158 deg) and rejected
-    (docs/performance.md, street scale)."""
-    from vrhcf_core.config import RegistrationConfig
-    from vrhcf_core.preprocess import STREET_EXTENT_M, is_street_scale
+def _both_street_scale(source, target) -> bool:
+    from vrhcf_core.preprocess import is_street_scale
 
-    outdoor = RegistrationConfig.preset('outdoor').patches.radius_m
-    if config.patches.radius_m >= outdoor or not (is_street_scale(source)
-                                                  and is_street_scale(target)):
-        return ''
-    return (f'note: both clouds are street-scale (over a tenth of their points beyond '
-            f'{STREET_EXTENT_M:g} m of their median) and preset {config.name!r} describes '
-            f'{config.patches.radius_m:g} m patches; --preset outdoor is made for them')
+    return is_street_scale(source) and is_street_scale(target)
 
 
 def _register(args) -> int:
@@ -147,15 +137,27 @@ def _register(args) -> int:
         T_gt = read_matrix(args.gt) if args.gt else None
     except ValueError as exc:
         return _fail(str(exc))
+    from vrhcf_core.preprocess import STREET_EXTENT_M
+    from vrhcf_core.registrar import street_scale_note
+
+    chosen = ''
+    if args.preset is None and _both_street_scale(source, target):
+        # the machine's default preset is sized for rooms; street scans get `outdoor`'s lengths
+        args.preset = 'outdoor'
+        chosen = (f'both clouds are street-scale (over a tenth of their points beyond '
+                  f'{STREET_EXTENT_M:g} m of their median): preset outdoor (name --preset to '
+                  f'choose another)')
     try:
         registrar = _make_registrar(args)
     except ValueError as exc:
         return _fail(str(exc))
+    if chosen:
+        print(chosen, file=sys.stderr)
     print(f'registering {len(source)} -> {len(target)} points with preset '
           f'{registrar.config.name!r} on {registrar.device}', file=sys.stderr)
-    hint = _scale_hint(source, target, registrar.config)
-    if hint:
-        print(hint, file=sys.stderr)
+    note = street_scale_note(source, target, registrar.config)
+    if note:
+        print(f'note: {note} (--preset outdoor)', file=sys.stderr)
     result = registrar.register(source, target)
     report = result.summary()
     report['num_correspondences'] = int(result.num_correspondences)
