@@ -8,7 +8,8 @@
     .venv/bin/python benchmarks/bench_register.py street SCAN.npy [SCAN.npy ...] [--copies 3]
     .venv/bin/python benchmarks/bench_register.py diagnose --preset fast --pairs 8
     .venv/bin/python benchmarks/bench_register.py matches --root SCANS --split validation \
-        --variants lidar --scales 1 2 1,3 --both-signs
+        --variants lidar --scales 1 2 1,3 --both-signs [--lrf-scales 1 2] [--linearity 0.9]
+    .venv/bin/python benchmarks/bench_register.py scale --root STREET --factors 5 3 2
 
 SCANS is a directory of real scans (`vrhcf eval --dataset scans` reads the same: the held-out
 split of `vrhcf_core/eval/scans.py` by default). A pair succeeds when RE <= 15 deg and
@@ -85,7 +86,16 @@ within `--radius` of their true position whose nearest target descriptor is such
 (top-1), averaged over pairs. `--both-signs` adds, for one radius, the top-1 when each source
 descriptor is compared with both z signs of every target frame (the target's grids reversed in
 latitude and longitude, a 180 deg turn of the frame about its x axis) and the nearer one counts:
-what a perfect z-sign disambiguation could gain at most.
+what a perfect z-sign disambiguation could gain at most. `--lrf-scales F ...` runs every
+`--scales` option with its frames from F x wider patches (`patches.lrf_scale`);
+`--linearity L ...` adds, for the first option, the top-1 with the keypoints of both clouds
+whose neighbourhood (within the patch radius) is linear by more than L, (l1 - l2) / l1 of its
+covariance's eigenvalues, left out (a patch of one LiDAR ring), and the mean linearity of the
+target keypoints chosen as nearest against that of all of them (are line-like patches hubs?).
+
+`scale`: `outdoor` (`fast` with every length x5, `vrhcf_core.config.scaled`) against the same
+preset with every length x F instead, for each `--factors` F, on the street-scale real-scan
+pairs of `--split` (all variants), RR per scan.
 """
 from __future__ import annotations
 
@@ -481,8 +491,12 @@ def matches(args) -> int:
     from vrhcf_core.transforms import apply_transform
 
     base = RegistrationConfig.preset(args.preset, seed=args.seed)
-    options = [tuple(float(v) for v in text.split(',')) for text in args.scales]
-    registrars = {o: Registrar(base.with_stage(patches={'scales': o})) for o in options}
+    options = [(tuple(float(v) for v in text.split(',')), float(lrf))
+               for text in args.scales for lrf in args.lrf_scales]
+    registrars = {o: Registrar(base.with_stage(patches={'scales': o[0], 'lrf_scale': o[1]}))
+                  for o in options}
+    first = options[0]
+    hubs = []
     rates: dict[str, list[float]] = {}
     dataset = ScanDataset(args.root, split=args.split, variants=args.variants.split(','),
                           pairs_per_scan=args.pairs_per_scan, seed=args.seed)
@@ -504,8 +518,24 @@ def matches(args) -> int:
                 break
 
             distance = -source.descriptors @ target.descriptors.T  # unit rows: same order
-            row[','.join(f'{v:g}' for v in option)] = _top1(distance, partners, has)
-            if args.both_signs and len(option) == 1:
+            scales, lrf_scale = option
+            key = ','.join(f'{v:g}' for v in scales)
+            row[key if lrf_scale == 1.0 else f'{key}; frames x{lrf_scale:g}'] = _top1(
+                distance, partners, has)
+            if option == first and args.linearity:
+                radius = registrar.config.patches.radius_m
+                source_line = _linearity(source.points, source.keypoints, radius)
+                target_line = _linearity(target.points, target.keypoints, radius)
+                nearest = np.argmin(distance, axis=1)
+                hubs.append((float(np.mean(target_line[nearest])), float(np.mean(target_line))))
+                for limit in args.linearity:
+                    keep = target_line <= limit
+                    kept = np.flatnonzero(keep)
+                    near = [set(np.flatnonzero(np.isin(kept, p))) for p in partners]
+                    rows = np.array([len(n) > 0 for n in near]) & (source_line <= limit)
+                    row[f'{key}; linearity <= {limit:g}'] = (
+                        _top1(distance[:, keep], near, rows) if rows.sum() else float('nan'))
+            if args.both_signs and len(scales) == 1 and lrf_scale == 1.0:
                 grids = registrar.grids(pair.target, side='target')  # the same keypoints
                 flipped = registrar.extractor(np.ascontiguousarray(grids[:, :, ::-1, ::-1]))
                 row['both signs'] = _top1(np.minimum(distance, -source.descriptors @ flipped.T),
@@ -520,8 +550,68 @@ def matches(args) -> int:
               flush=True)
     pairs = len(next(iter(rates.values()), []))
     print(f'{args.preset}, {args.split} {args.variants}, {pairs} pairs: mean top-1 '
-          + ', '.join(f'{k if k == "both signs" else f"scales ({k})"} {100 * np.mean(v):.1f} %'
-                      for k, v in rates.items()))
+          + ', '.join(f'{k if k == "both signs" else f"scales ({k})"} '
+                      f'{100 * np.nanmean(v):.1f} %' for k, v in rates.items()))
+    if hubs:
+        chosen, every = np.mean(hubs, axis=0)
+        print(f'mean linearity of the target keypoints chosen as nearest {chosen:.2f}, of all '
+              f'target keypoints {every:.2f}')
+    return 0
+
+
+def _linearity(points: np.ndarray, centers: np.ndarray, radius: float) -> np.ndarray:
+    """(l1 - l2) / l1 of the covariance of each centre's neighbours within `radius` (1 with
+    fewer than 5 of them): 1 for points on a line, 0 for a plane or a ball."""
+    from scipy.spatial import cKDTree
+
+    out = np.ones(len(centers))
+    for i, near in enumerate(cKDTree(points).query_ball_point(centers, radius)):
+        if len(near) >= 5:
+            offsets = points[near] - centers[i]
+            values = np.linalg.eigvalsh(offsets.T @ offsets / len(near))[::-1]
+            out[i] = (values[0] - values[1]) / max(values[0], 1e-12)
+    return out
+
+
+def scale(args) -> int:
+    """RR of `outdoor` with every length x F (F = 5: the preset itself), per scan."""
+    from vrhcf_core import Registrar, RegistrationConfig
+    from vrhcf_core.config import scaled
+    from vrhcf_core.eval.metrics import registration_success
+    from vrhcf_core.eval.scans import ScanDataset
+
+    outdoor = RegistrationConfig.preset('outdoor', seed=args.seed)
+    fast = RegistrationConfig.preset('fast', seed=args.seed)
+    factor0 = outdoor.patches.radius_m / fast.patches.radius_m  # 5
+    registrars = {}
+    for factor in args.factors:
+        config = scaled(fast, factor, name='outdoor').with_stage(  # outdoor's own settings
+            keypoints={'num_keypoints': outdoor.keypoints.num_keypoints,
+                       'ground_band_m': outdoor.keypoints.ground_band_m * factor / factor0},
+            patches={'scales': outdoor.patches.scales},
+            matching={'temperature': outdoor.matching.temperature})
+        registrars[factor] = Registrar(config)
+    dataset = ScanDataset(args.root, split=args.split, variants=args.variants.split(','),
+                          pairs_per_scan=args.pairs_per_scan, seed=args.seed)
+    right: dict[float, dict[str, list[bool]]] = {f: {} for f in args.factors}
+    for lazy in dataset:
+        try:
+            pair = lazy.build()
+        except RuntimeError as exc:  # no pair in the overlap range: as vrhcf eval, left out
+            print(f'{lazy.name}: not built ({exc})', file=sys.stderr)
+            continue
+        scan = pair.name.split('/')[0]
+        cells = []
+        for factor, registrar in registrars.items():
+            result = registrar.register(pair.source, pair.target)
+            ok = registration_success(result.transformation, pair.T_target_source)
+            right[factor].setdefault(scan, []).append(ok)
+            cells.append(f'x{factor:g} {"right" if ok else "wrong"}')
+        print(pair.name, ', '.join(cells), file=sys.stderr, flush=True)
+    for factor, scans in right.items():
+        every = [ok for oks in scans.values() for ok in oks]
+        print(f'x{factor:g}: RR {100 * np.mean(every):.1f} % of {len(every)} pairs ('
+              + ', '.join(f'{name} {sum(v)}/{len(v)}' for name, v in scans.items()) + ')')
     return 0
 
 
@@ -602,18 +692,31 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--preset', default='fast')
     p.add_argument('--scales', nargs='+', default=['1', '2', '1,3'],
                    help='patches.scales options, each comma-separated factors')
+    p.add_argument('--lrf-scales', nargs='+', default=['1'],
+                   help='patches.lrf_scale options (frames from wider patches), each with '
+                        'every --scales option')
+    p.add_argument('--linearity', nargs='*', type=float, default=[],
+                   help='also the top-1 without the keypoints more linear than each of these')
     p.add_argument('--both-signs', action='store_true',
                    help='also one radius matched against both z signs of the target frames')
     p.add_argument('--radius', type=float, default=0.1,
                    help='a target keypoint this close to the true position is a partner (m)')
     p.add_argument('--min-partners', type=int, default=5)
     p.add_argument('--seed', type=int, default=0)
+
+    p = sub.add_parser('scale', help="outdoor's RR with every length x F instead of x5")
+    p.add_argument('--root', required=True, help='directory of street-scale real scans')
+    p.add_argument('--split', default='validation', choices=SPLITS)
+    p.add_argument('--variants', default='density,sfm,lidar,lidar_unseen,rig')
+    p.add_argument('--pairs-per-scan', type=int, default=2)
+    p.add_argument('--factors', nargs='+', type=float, default=[5.0, 3.0, 2.0])
+    p.add_argument('--seed', type=int, default=0)
     return main_parser
 
 
 COMMANDS = {'compare': compare, 'stages': stages, 'keypoints': keypoints,
             'correspondences': correspondences, 'street': street, 'diagnose': diagnose,
-            'matches': matches}
+            'matches': matches, 'scale': scale}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -114,8 +114,15 @@ class PatchConfig:
     # divided by sqrt(len(scales)) (a unit vector whose squared distance is the mean of the
     # scales'). (1.0,): the single-scale descriptor the weights were trained on.
     scales: tuple[float, ...] = (1.0,)
+    # The local reference frames from patches lrf_scale x radius_m (each on the cloud coarsened
+    # to lrf_scale x the side's voxel, as many points), the grids still from the radius_m
+    # patches; 1.0: one patch for both, as the weights were trained. Measured on LiDAR-like
+    # validation pairs and not taken (no gain: MODEL_CARD.md, "Measured and not taken").
+    lrf_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        _check(math.isfinite(self.lrf_scale) and self.lrf_scale >= 1.0, 'patches.lrf_scale',
+               f'must be finite and >= 1, got {self.lrf_scale}')
         _check(self.radius_m > 0.0, 'radius_m', f'must be > 0, got {self.radius_m}')
         _check(self.num_points >= 8, 'patches.num_points', f'must be >= 8, got {self.num_points}')
         try:

@@ -40,8 +40,13 @@ class SphericalGrids:
 def describe_keypoints(points: np.ndarray, centers: np.ndarray, *, radius_m: float,
                        num_points: int, num_radial: int, num_latitude: int, num_longitude: int,
                        soft: bool, normalization: str,
-                       rng: np.random.Generator | None = None) -> SphericalGrids:
-    """Normalized spherical voxel grids of the patches around `centers` (K, 3) in `points`."""
+                       rng: np.random.Generator | None = None,
+                       lrf_radius_m: float | None = None,
+                       lrf_points: np.ndarray | None = None) -> SphericalGrids:
+    """Normalized spherical voxel grids of the patches around `centers` (K, 3) in `points`.
+
+    `lrf_radius_m` (None: `radius_m`): the frames are computed on the patches of that radius
+    in `lrf_points` (None: `points`), the grids still on the `radius_m` patches."""
     timings = {}
     start = time.perf_counter()
     # The patches as distinct points with multiplicities (vrhcf_core.patches.PatchSet): the
@@ -51,7 +56,12 @@ def describe_keypoints(points: np.ndarray, centers: np.ndarray, *, radius_m: flo
     counts = patch_set.counts
     timings['patches'] = time.perf_counter() - start
     start = time.perf_counter()
-    lrf = compute_lrf_set(patch_set, radius_m=radius_m)  # (K, 3, 3)
+    if lrf_radius_m is None:
+        lrf = compute_lrf_set(patch_set, radius_m=radius_m)  # (K, 3, 3)
+    else:  # a wider support for the frames (patches.lrf_scale)
+        wide = extract_patch_set(points if lrf_points is None else lrf_points, centers,
+                                 radius_m=lrf_radius_m, num_points=num_points, rng=rng)
+        lrf = compute_lrf_set(wide, radius_m=lrf_radius_m)
     local = align_patch_set(patch_set, lrf)  # (T, 3)
     timings['lrf'] = time.perf_counter() - start
     start = time.perf_counter()
@@ -65,13 +75,17 @@ def describe_keypoints(points: np.ndarray, centers: np.ndarray, *, radius_m: flo
 
 def grids_from_config(points: np.ndarray, centers: np.ndarray, patches: PatchConfig,
                       voxel_grid: VoxelGridConfig, *,
-                      rng: np.random.Generator | None = None) -> SphericalGrids:
-    """`describe_keypoints` with the options of the patch and voxel grid stages."""
+                      rng: np.random.Generator | None = None,
+                      lrf_points: np.ndarray | None = None) -> SphericalGrids:
+    """`describe_keypoints` with the options of the patch and voxel grid stages (the frames'
+    wider support of `patches.lrf_scale` taken in `lrf_points`, default `points`)."""
+    lrf_radius = None if patches.lrf_scale == 1.0 else patches.radius_m * patches.lrf_scale
     return describe_keypoints(points, centers, radius_m=patches.radius_m,
                               num_points=patches.num_points, num_radial=voxel_grid.num_radial,
                               num_latitude=voxel_grid.num_latitude,
                               num_longitude=voxel_grid.num_longitude, soft=voxel_grid.soft,
-                              normalization=voxel_grid.normalization, rng=rng)
+                              normalization=voxel_grid.normalization, rng=rng,
+                              lrf_radius_m=lrf_radius, lrf_points=lrf_points)
 
 
 def describe_fpfh(points: np.ndarray, centers: np.ndarray, *, radius_m: float) -> np.ndarray:

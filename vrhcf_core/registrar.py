@@ -516,7 +516,12 @@ class Registrar:
                 patches = replace(pc, radius_m=pc.radius_m * factor)
                 if factor > 1.0 and voxel_m > 0.0:
                     cloud = voxel_downsample(points, voxel_m * factor).astype(np.float32)
-            spherical = grids_from_config(cloud, centers, patches, vg, rng=rng)
+            lrf_cloud = None  # patches.lrf_scale: the frames' wider patch on a coarser grid
+            if patches.lrf_scale != 1.0 and voxel_m > 0.0:
+                lrf_cloud = voxel_downsample(points, voxel_m * max(factor, 1.0)
+                                             * patches.lrf_scale).astype(np.float32)
+            spherical = grids_from_config(cloud, centers, patches, vg, rng=rng,
+                                          lrf_points=lrf_cloud)
             for key, value in spherical.timings.items():
                 timings[key] = timings.get(key, 0.0) + value
             grids.append(spherical.grids)

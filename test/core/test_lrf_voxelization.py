@@ -429,6 +429,34 @@ def test_grids_from_config_unpacks_the_patch_and_voxel_grid_configs(rng):
     np.testing.assert_allclose(grids.grids.sum(axis=(1, 2, 3)), 1.0, rtol=1e-5)  # sphere norm.
 
 
+def test_lrf_scale_takes_the_frames_from_the_wider_patch_and_the_grid_from_the_patch(rng):
+    """patches.lrf_scale 2: the frames are those of the 2 r patches (in the cloud given for
+    them), the grids those of the r patches seen in those frames; below 1 is refused."""
+    points = rng.uniform(-1.0, 1.0, (4000, 3)).astype(np.float32)
+    coarse = points[::2]
+    centers = points[:20]
+    voxel_grid = VoxelGridConfig(num_longitude=8, num_latitude=4, num_radial=3)
+    wide = grids_from_config(points, centers, PatchConfig(radius_m=0.4, num_points=64,
+                                                          lrf_scale=2.0), voxel_grid,
+                             rng=np.random.default_rng(1), lrf_points=coarse)
+    frames = describe_keypoints(coarse, centers, radius_m=0.8, num_points=64, num_radial=3,
+                                num_latitude=4, num_longitude=8, soft=True,
+                                normalization='msn', rng=np.random.default_rng(2))
+    narrow = grids_from_config(points, centers, PatchConfig(radius_m=0.4, num_points=64),
+                               voxel_grid, rng=np.random.default_rng(1))
+    z_wide, z_frames, z_narrow = wide.lrf[:, 2], frames.lrf[:, 2], narrow.lrf[:, 2]
+    # the 0.8 m frames, up to the draw of the wide patch's points (the z axis of a patch of
+    # uniform noise is ill-defined, so compare against the narrow frames' disagreement)
+    agree_wide = np.abs(np.einsum('ki,ki->k', z_wide, z_frames))
+    agree_narrow = np.abs(np.einsum('ki,ki->k', z_narrow, z_frames))
+    assert not np.allclose(wide.lrf, narrow.lrf, atol=1e-3)
+    assert np.median(agree_wide) > np.median(agree_narrow)
+    assert wide.grids.shape == narrow.grids.shape and not np.allclose(wide.grids, narrow.grids)
+    np.testing.assert_array_equal(wide.counts, narrow.counts)  # the grids' own r patches
+    with pytest.raises(ValueError, match='lrf_scale'):
+        PatchConfig(lrf_scale=0.5)
+
+
 # ---- the weighted layout gives the dense layout's frames and grids ----------------------------
 
 @pytest.mark.parametrize('soft', [True, False])
