@@ -476,6 +476,20 @@ def diagnose(args) -> int:
     return 0
 
 
+def _scan_pairs(args):
+    """The real-scan pairs of `args` (root, split, variants, pairs_per_scan, seed), each built;
+    one that cannot be (no pair in the overlap range) is left out, as by `vrhcf eval`."""
+    from vrhcf_core.eval.scans import ScanDataset
+
+    dataset = ScanDataset(args.root, split=args.split, variants=args.variants.split(','),
+                          pairs_per_scan=args.pairs_per_scan, seed=args.seed)
+    for lazy in dataset:
+        try:
+            yield lazy.build()
+        except RuntimeError as exc:
+            print(f'{lazy.name}: not built ({exc})', file=sys.stderr)
+
+
 def _top1(distance: np.ndarray, partners: list, has: np.ndarray) -> float:
     """Share of the rows with a partner whose least `distance` column is one of them."""
     nearest = np.argmin(distance, axis=1)
@@ -487,7 +501,6 @@ def matches(args) -> int:
     from scipy.spatial import cKDTree
 
     from vrhcf_core import Registrar, RegistrationConfig
-    from vrhcf_core.eval.scans import ScanDataset
     from vrhcf_core.transforms import apply_transform
 
     base = RegistrationConfig.preset(args.preset, seed=args.seed)
@@ -498,14 +511,7 @@ def matches(args) -> int:
     first = options[0]
     hubs = []
     rates: dict[str, list[float]] = {}
-    dataset = ScanDataset(args.root, split=args.split, variants=args.variants.split(','),
-                          pairs_per_scan=args.pairs_per_scan, seed=args.seed)
-    for lazy in dataset:
-        try:
-            pair = lazy.build()
-        except RuntimeError as exc:  # no pair in the overlap range: as vrhcf eval, left out
-            print(f'{lazy.name}: not built ({exc})', file=sys.stderr)
-            continue
+    for pair in _scan_pairs(args):
         row = {}
         for option, registrar in registrars.items():
             source = registrar.describe(pair.source, side='source')
@@ -578,7 +584,6 @@ def scale(args) -> int:
     from vrhcf_core import Registrar, RegistrationConfig
     from vrhcf_core.config import scaled
     from vrhcf_core.eval.metrics import registration_success
-    from vrhcf_core.eval.scans import ScanDataset
 
     outdoor = RegistrationConfig.preset('outdoor', seed=args.seed)
     fast = RegistrationConfig.preset('fast', seed=args.seed)
@@ -591,15 +596,8 @@ def scale(args) -> int:
             patches={'scales': outdoor.patches.scales},
             matching={'temperature': outdoor.matching.temperature})
         registrars[factor] = Registrar(config)
-    dataset = ScanDataset(args.root, split=args.split, variants=args.variants.split(','),
-                          pairs_per_scan=args.pairs_per_scan, seed=args.seed)
     right: dict[float, dict[str, list[bool]]] = {f: {} for f in args.factors}
-    for lazy in dataset:
-        try:
-            pair = lazy.build()
-        except RuntimeError as exc:  # no pair in the overlap range: as vrhcf eval, left out
-            print(f'{lazy.name}: not built ({exc})', file=sys.stderr)
-            continue
+    for pair in _scan_pairs(args):
         scan = pair.name.split('/')[0]
         cells = []
         for factor, registrar in registrars.items():
