@@ -22,7 +22,8 @@ import numpy as np
 from vrhcf_core.errors import VrhcfError
 
 __all__ = ['STREET_EXTENT_M', 'InputError', 'as_generator', 'is_street_scale', 'sanitize_points',
-           'preprocess_cloud', 'voxel_downsample', 'voxel_downsample_attributes']
+           'preprocess_cloud', 'street_scale_note', 'voxel_downsample',
+           'voxel_downsample_attributes']
 
 # A cloud is street-scale when the 90th percentile of its points' distances from its median
 # point is above this, i.e. more than a tenth of it lies farther away (car LiDARs, a factory
@@ -114,6 +115,22 @@ def is_street_scale(points: np.ndarray) -> bool:
         return False
     spread = np.linalg.norm(points - np.median(points, axis=0), axis=1)
     return float(np.percentile(spread, 90.0)) > STREET_EXTENT_M
+
+
+def street_scale_note(source: np.ndarray, target: np.ndarray, config: Any) -> str:
+    """Why `config` does not suit these clouds, or '': both clouds (N, 3) are street-scale
+    (`preprocess.is_street_scale`) and its patches are smaller than `outdoor`'s. Room-sized
+    patches on street scans see too little of them: `fast` on street pairs was wrong (RE 158
+    deg) and rejected (docs/performance.md, street scale). `config`: a RegistrationConfig."""
+    from vrhcf_core.config import RegistrationConfig  # torch-free, as this module
+
+    outdoor = RegistrationConfig.preset('outdoor').patches.radius_m
+    if config.patches.radius_m >= outdoor or not (is_street_scale(source)
+                                                  and is_street_scale(target)):
+        return ''
+    return (f'both clouds are street-scale (over a tenth of their points beyond '
+            f'{STREET_EXTENT_M:g} m of their median) and preset {config.name!r} describes '
+            f'{config.patches.radius_m:g} m patches; preset outdoor is made for them')
 
 
 def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:

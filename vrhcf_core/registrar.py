@@ -35,13 +35,7 @@ from vrhcf_core.keypoints import keypoints_from_config
 from vrhcf_core.matching import match_from_config
 from vrhcf_core.network import network_for
 from vrhcf_core.pose import pose_from_config, refine_icp, weighted_svd
-from vrhcf_core.preprocess import (
-    STREET_EXTENT_M,
-    InputError,
-    is_street_scale,
-    preprocess_cloud,
-    voxel_downsample,
-)
+from vrhcf_core.preprocess import InputError, preprocess_cloud, voxel_downsample
 from vrhcf_core.scoring import (
     ConfidenceModel,
     Evidence,
@@ -56,7 +50,7 @@ from vrhcf_core.structure import refine_on_structure
 from vrhcf_core.transforms import apply_transform, make_transform
 
 __all__ = ['CloudFeatures', 'InputError', 'Registrar', 'RegistrationResult', 'default_preset',
-           'refine_from_initial_guess', 'street_scale_note', 'synthetic_room_pair']
+           'refine_from_initial_guess', 'synthetic_room_pair']
 
 LOGGER = logging.getLogger(__name__)
 MIN_POINTS = 16  # below this after preprocessing no patch statistics make sense
@@ -133,20 +127,6 @@ class RegistrationResult:
             'reason': self.reason,
             'evidence': self.evidence.to_dict() if self.evidence is not None else None,
         }
-
-
-def street_scale_note(source: np.ndarray, target: np.ndarray, config: RegistrationConfig) -> str:
-    """Why `config` does not suit these clouds, or '': both clouds (N, 3) are street-scale
-    (`preprocess.is_street_scale`) and its patches are smaller than `outdoor`'s. Room-sized
-    patches on street scans see too little of them: `fast` on street pairs was wrong (RE 158
-    deg) and rejected (docs/performance.md, street scale)."""
-    outdoor = RegistrationConfig.preset('outdoor').patches.radius_m
-    if config.patches.radius_m >= outdoor or not (is_street_scale(source)
-                                                  and is_street_scale(target)):
-        return ''
-    return (f'both clouds are street-scale (over a tenth of their points beyond '
-            f'{STREET_EXTENT_M:g} m of their median) and preset {config.name!r} describes '
-            f'{config.patches.radius_m:g} m patches; preset outdoor is made for them')
 
 
 def default_preset(device: str = 'auto') -> str:

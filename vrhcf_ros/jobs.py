@@ -17,8 +17,7 @@ import traceback
 from typing import Any
 
 from msg_adapters import ERROR, NS_PER_S, OK
-from vrhcf_core.preprocess import InputError
-from vrhcf_core.registrar import street_scale_note
+from vrhcf_core.preprocess import InputError, street_scale_note
 from vrhcf_ros.inputs import InputRejected
 from vrhcf_ros.memory import trim_heap
 from vrhcf_ros.pairing import Pair

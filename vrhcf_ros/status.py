@@ -101,7 +101,7 @@ class RegistrationStats:
     # from the arrival of the pair's later cloud to the start of its registration (the worker
     # was busy with an earlier pair meanwhile)
     last_wait_s: float = math.nan
-    # why the preset does not suit the clouds ('' when it does; vrhcf_core.registrar.
+    # why the preset does not suit the clouds ('' when it does; vrhcf_core.preprocess.
     # street_scale_note), found on the first pair of each pair of frames
     scale_note: str = ''
 

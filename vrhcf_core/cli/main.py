@@ -137,8 +137,7 @@ def _register(args) -> int:
         T_gt = read_matrix(args.gt) if args.gt else None
     except ValueError as exc:
         return _fail(str(exc))
-    from vrhcf_core.preprocess import STREET_EXTENT_M
-    from vrhcf_core.registrar import street_scale_note
+    from vrhcf_core.preprocess import STREET_EXTENT_M, street_scale_note
 
     chosen = ''
     if args.preset is None and _both_street_scale(source, target):
