@@ -512,9 +512,10 @@ def test_multi_scale_descriptors_stack_one_unit_descriptor_per_patch_radius(monk
     calls = []
     original = registrar_module.grids_from_config
 
-    def recording(points, centers, patches, voxel_grid, *, rng=None):
+    def recording(points, centers, patches, voxel_grid, *, rng=None, lrf_points=None):
+        assert lrf_points is None  # patches.lrf_scale 1: the frames from the patch itself
         calls.append((np.array(points), patches.radius_m))
-        return original(points, centers, patches, voxel_grid, rng=rng)
+        return original(points, centers, patches, voxel_grid, rng=rng, lrf_points=lrf_points)
 
     monkeypatch.setattr(registrar_module, 'grids_from_config', recording)
     one = Registrar(base).describe(source, side='source')
