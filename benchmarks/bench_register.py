@@ -586,16 +586,9 @@ def scale(args) -> int:
     from vrhcf_core.eval.metrics import registration_success
 
     outdoor = RegistrationConfig.preset('outdoor', seed=args.seed)
-    fast = RegistrationConfig.preset('fast', seed=args.seed)
-    factor0 = outdoor.patches.radius_m / fast.patches.radius_m  # 5
-    registrars = {}
-    for factor in args.factors:
-        config = scaled(fast, factor, name='outdoor').with_stage(  # outdoor's own settings
-            keypoints={'num_keypoints': outdoor.keypoints.num_keypoints,
-                       'ground_band_m': outdoor.keypoints.ground_band_m * factor / factor0},
-            patches={'scales': outdoor.patches.scales},
-            matching={'temperature': outdoor.matching.temperature})
-        registrars[factor] = Registrar(config)
+    factor0 = outdoor.patches.radius_m / RegistrationConfig.preset('fast').patches.radius_m  # 5
+    registrars = {factor: Registrar(scaled(outdoor, factor / factor0, name='outdoor'))
+                  for factor in args.factors}  # outdoor's own settings, its lengths x F / 5
     right: dict[float, dict[str, list[bool]]] = {f: {} for f in args.factors}
     for pair in _scan_pairs(args):
         scan = pair.name.split('/')[0]

@@ -469,8 +469,8 @@ MULTI_SCALE = (1.0, 3.0)
 
 
 def scaled(config: RegistrationConfig, factor: float, *, name: str) -> RegistrationConfig:
-    """`config` with every length multiplied by `factor`: voxels, keypoint spacing, patch
-    radius, the consistency / inlier / NMS / ICP / overlap thresholds.
+    """`config` with every length multiplied by `factor`: voxels, keypoint spacing and ground
+    band, patch radius, the consistency / inlier / NMS / ICP / overlap thresholds.
 
     The descriptor sees a patch as counts on a spherical grid scaled to its radius, normalized
     by the mass of each ball (MSN), so a scene `factor` times larger sampled `factor` times
@@ -488,7 +488,8 @@ def scaled(config: RegistrationConfig, factor: float, *, name: str) -> Registrat
         config, name=name, weights_preset=config.weights_preset or config.name,
         source_preprocess=preprocess(config.source_preprocess),
         target_preprocess=preprocess(config.target_preprocess),
-        keypoints=replace(config.keypoints, spacing_m=config.keypoints.spacing_m * factor),
+        keypoints=replace(config.keypoints, spacing_m=config.keypoints.spacing_m * factor,
+                          ground_band_m=config.keypoints.ground_band_m * factor),
         patches=replace(config.patches, radius_m=config.patches.radius_m * factor),
         filtering=replace(f, sigma_d_m=f.sigma_d_m * factor,
                           inlier_threshold_m=f.inlier_threshold_m * factor,

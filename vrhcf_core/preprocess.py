@@ -21,8 +21,8 @@ import numpy as np
 
 from vrhcf_core.errors import VrhcfError
 
-__all__ = ['STREET_EXTENT_M', 'InputError', 'as_generator', 'is_street_scale', 'sanitize_points',
-           'preprocess_cloud', 'street_scale_note', 'voxel_downsample',
+__all__ = ['STREET_EXTENT_M', 'InputError', 'as_generator', 'both_street_scale', 'is_street_scale',
+           'sanitize_points', 'preprocess_cloud', 'street_scale_note', 'voxel_downsample',
            'voxel_downsample_attributes']
 
 # A cloud is street-scale when the 90th percentile of its points' distances from its median
@@ -30,6 +30,7 @@ __all__ = ['STREET_EXTENT_M', 'InputError', 'as_generator', 'is_street_scale', '
 # hall; a room scan or a depth camera's view lies well within it): the clouds the `outdoor`
 # preset is made for (vrhcf_core/eval/scans.py makes its pairs so).
 STREET_EXTENT_M = 8.0
+STREET_SCALE_RULE = f'over a tenth of their points beyond {STREET_EXTENT_M:g} m of their median'
 
 
 class InputError(VrhcfError):
@@ -117,6 +118,12 @@ def is_street_scale(points: np.ndarray) -> bool:
     return float(np.percentile(spread, 90.0)) > STREET_EXTENT_M
 
 
+def both_street_scale(source: np.ndarray, target: np.ndarray) -> bool:
+    """Whether both clouds are street-scale (`is_street_scale`; the target is not looked at
+    when the source is not)."""
+    return is_street_scale(source) and is_street_scale(target)
+
+
 def street_scale_note(source: np.ndarray, target: np.ndarray, config: Any) -> str:
     """Why `config` does not suit these clouds, or '': both clouds (N, 3) are street-scale
     (`preprocess.is_street_scale`) and its patches are smaller than `outdoor`'s. Room-sized
@@ -125,12 +132,10 @@ def street_scale_note(source: np.ndarray, target: np.ndarray, config: Any) -> st
     from vrhcf_core.config import RegistrationConfig  # torch-free, as this module
 
     outdoor = RegistrationConfig.preset('outdoor').patches.radius_m
-    if config.patches.radius_m >= outdoor or not (is_street_scale(source)
-                                                  and is_street_scale(target)):
+    if config.patches.radius_m >= outdoor or not both_street_scale(source, target):
         return ''
-    return (f'both clouds are street-scale (over a tenth of their points beyond '
-            f'{STREET_EXTENT_M:g} m of their median) and preset {config.name!r} describes '
-            f'{config.patches.radius_m:g} m patches; preset outdoor is made for them')
+    return (f'both clouds are street-scale ({STREET_SCALE_RULE}) and preset {config.name!r} '
+            f'describes {config.patches.radius_m:g} m patches; preset outdoor is made for them')
 
 
 def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:

@@ -260,6 +260,8 @@ def test_scaled_multiplies_every_length_and_nothing_else():
     assert outdoor.patches == replace(big.patches, scales=(1.0, 3.0))  # r and 3 r
     assert outdoor.keypoints.num_keypoints == 2000 and outdoor.keypoints.ground_band_m == 0.3
     assert fast.keypoints.ground_band_m == 0.0  # indoors the largest plane may be a wall
+    # the ground band is a length too; outdoor x 0.6 is fast x 3 with outdoor's settings
+    assert scaled(outdoor, 0.6, name='x').keypoints.ground_band_m == pytest.approx(0.18)
     with pytest.raises(ConfigError, match='factor'):
         scaled(fast, 0.0, name='x')
 

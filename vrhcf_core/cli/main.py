@@ -119,12 +119,6 @@ def _read_overrides(path: str) -> dict:
     return data
 
 
-def _both_street_scale(source, target) -> bool:
-    from vrhcf_core.preprocess import is_street_scale
-
-    return is_street_scale(source) and is_street_scale(target)
-
-
 def _register(args) -> int:
     from vrhcf_core.eval.metrics import RESULT_JSON_NAMES, pair_record
     from vrhcf_core.io import read_matrix, read_point_cloud
@@ -137,15 +131,14 @@ def _register(args) -> int:
         T_gt = read_matrix(args.gt) if args.gt else None
     except ValueError as exc:
         return _fail(str(exc))
-    from vrhcf_core.preprocess import STREET_EXTENT_M, street_scale_note
+    from vrhcf_core.preprocess import STREET_SCALE_RULE, both_street_scale, street_scale_note
 
     chosen = ''
-    if args.preset is None and _both_street_scale(source, target):
+    if args.preset is None and both_street_scale(source, target):
         # the machine's default preset is sized for rooms; street scans get `outdoor`'s lengths
         args.preset = 'outdoor'
-        chosen = (f'both clouds are street-scale (over a tenth of their points beyond '
-                  f'{STREET_EXTENT_M:g} m of their median): preset outdoor (name --preset to '
-                  f'choose another)')
+        chosen = (f'both clouds are street-scale ({STREET_SCALE_RULE}): preset outdoor (name '
+                  f'--preset to choose another)')
     try:
         registrar = _make_registrar(args)
     except ValueError as exc:
@@ -154,7 +147,9 @@ def _register(args) -> int:
         print(chosen, file=sys.stderr)
     print(f'registering {len(source)} -> {len(target)} points with preset '
           f'{registrar.config.name!r} on {registrar.device}', file=sys.stderr)
-    note = street_scale_note(source, target, registrar.config)
+    # a named preset only: the machine's default meets no street pair (it became outdoor)
+    note = '' if args.preset is None or chosen else street_scale_note(source, target,
+                                                                      registrar.config)
     if note:
         print(f'note: {note} (--preset outdoor)', file=sys.stderr)
     result = registrar.register(source, target)
