@@ -390,7 +390,9 @@ def street(args) -> int:
     from vrhcf_core.eval.metrics import registration_errors
     from vrhcf_core.transforms import apply_transform, random_transform
 
-    registrar = Registrar(RegistrationConfig.preset(args.preset))
+    config = RegistrationConfig.preset(args.preset).with_overrides(
+        RegistrationConfig.parse_overrides(args.overrides))
+    registrar = Registrar(config)
     registrar.warmup()
     totals = []
     for path in args.scans:
@@ -406,7 +408,8 @@ def street(args) -> int:
             totals.append(result.timings['total'])
             print(f'{path}: {len(source)} -> {len(scan)} points, {totals[-1]:.2f} s, '
                   f'converged {result.converged}, RE {re_deg:.3f} deg, TE {te_m:.3f} m')
-    print(f'{len(totals)} pairs with preset {args.preset!r}: median '
+    settings = f' ({", ".join(args.overrides)})' if args.overrides else ''
+    print(f'{len(totals)} pairs with preset {args.preset!r}{settings}: median '
           f'{statistics.median(totals):.2f} s, max {max(totals):.2f} s')
     return 0
 
@@ -662,6 +665,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--preset', default='outdoor')
     p.add_argument('--copies', type=int, default=3)
     p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--set', action='append', default=[], metavar='STAGE.FIELD=VALUE',
+                   dest='overrides', help="a setting over the preset's (repeatable), as "
+                                          "`vrhcf register --set`")
 
     p = sub.add_parser('diagnose', help='per-pair stage diagnostics on a simulated suite')
     p.add_argument('--preset', default='fast')

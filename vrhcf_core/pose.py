@@ -194,16 +194,19 @@ def _neighbourhood_spread(points: np.ndarray, tree, *, radius_m: float, max_nn: 
     """``(count (N,), eigenvalues (N, 3) ascending, eigenvectors (N, 3, 3))`` of the scatter of
     each point's neighbourhood: up to `max_nn` neighbours within `radius_m`, the point itself
     included (Open3D's hybrid search)."""
-    distance, index = tree.query(points, k=min(max_nn, len(points)), distance_upper_bound=radius_m)
+    distance, index = tree.query(points, k=min(max_nn, len(points)), distance_upper_bound=radius_m,
+                                 workers=-1)
     distance, index = distance.reshape(len(points), -1), index.reshape(len(points), -1)
     valid = np.isfinite(distance)  # (N, k)
-    safe = np.where(valid, index, 0)
-    neighbours = points[safe]  # (N, k, 3)
     count = valid.sum(axis=1)  # (N,)
-    weight = valid[..., None].astype(np.float64)
-    mean = (neighbours * weight).sum(axis=1) / np.maximum(count, 1)[:, None]
-    centred = (neighbours - mean[:, None, :]) * weight
-    values, vectors = np.linalg.eigh(np.einsum('nki,nkj->nij', centred, centred))
+    # offsets from the point itself (short vectors: no cancellation far from the origin), the
+    # missing neighbours' zero; scatter about the mean = sum o o^T - (sum o)(sum o)^T / count
+    offsets = points[np.where(valid, index, 0)] - points[:, None, :]  # (N, k, 3)
+    offsets[~valid] = 0.0
+    total = offsets.sum(axis=1)  # (N, 3)
+    scatter = (np.matmul(offsets.transpose(0, 2, 1), offsets)
+               - total[:, :, None] * total[:, None, :] / np.maximum(count, 1)[:, None, None])
+    values, vectors = np.linalg.eigh(scatter)
     return count, values, vectors
 
 
