@@ -583,7 +583,9 @@ def _linearity(points: np.ndarray, centers: np.ndarray, radius: float) -> np.nda
 
 
 def scale(args) -> int:
-    """RR of `outdoor` with every length x F (F = 5: the preset itself), per scan."""
+    """RR of `outdoor` with every length x F (F = 5: the preset itself), per scan, and of a
+    cascade over the factors in the order given: the first result the verdict accepts, else
+    the most confident one."""
     from vrhcf_core import Registrar, RegistrationConfig
     from vrhcf_core.config import scaled
     from vrhcf_core.eval.metrics import registration_success
@@ -593,19 +595,36 @@ def scale(args) -> int:
     registrars = {factor: Registrar(scaled(outdoor, factor / factor0, name='outdoor'))
                   for factor in args.factors}  # outdoor's own settings, its lengths x F / 5
     right: dict[float, dict[str, list[bool]]] = {f: {} for f in args.factors}
+    wrong_accepted = dict.fromkeys(args.factors, 0)
+    cascade = {'right': 0, 'wrong accepted': 0}
+    pairs = 0
     for pair in _scan_pairs(args):
         scan = pair.name.split('/')[0]
-        cells = []
+        cells, results = [], []
         for factor, registrar in registrars.items():
             result = registrar.register(pair.source, pair.target)
             ok = registration_success(result.transformation, pair.T_target_source)
             right[factor].setdefault(scan, []).append(ok)
-            cells.append(f'x{factor:g} {"right" if ok else "wrong"}')
-        print(pair.name, ', '.join(cells), file=sys.stderr, flush=True)
+            wrong_accepted[factor] += int(result.converged and not ok)
+            results.append((ok, result))
+            cells.append(f'x{factor:g} {"right" if ok else "wrong"}, '
+                         f'{"accepted" if result.converged else "rejected"} '
+                         f'{result.confidence:.2f}')
+        accepted = [r for r in results if r[1].converged]
+        ok, chosen = accepted[0] if accepted else max(results, key=lambda r: r[1].confidence)
+        cascade['right'] += int(ok)
+        cascade['wrong accepted'] += int(chosen.converged and not ok)
+        pairs += 1
+        print(pair.name, '; '.join(cells), file=sys.stderr, flush=True)
     for factor, scans in right.items():
         every = [ok for oks in scans.values() for ok in oks]
-        print(f'x{factor:g}: RR {100 * np.mean(every):.1f} % of {len(every)} pairs ('
+        print(f'x{factor:g}: RR {100 * np.mean(every):.1f} % of {len(every)} pairs, wrong '
+              f'accepted {wrong_accepted[factor]} ('
               + ', '.join(f'{name} {sum(v)}/{len(v)}' for name, v in scans.items()) + ')')
+    if len(args.factors) > 1 and pairs:
+        order = ' -> '.join(f'x{f:g}' for f in args.factors)
+        print(f'cascade {order}: RR {100 * cascade["right"] / pairs:.1f} % of {pairs} pairs, '
+              f'wrong accepted {cascade["wrong accepted"]}')
     return 0
 
 

@@ -554,9 +554,14 @@ PRESETS: dict[str, RegistrationConfig] = {
     # at 0.1 the dual softmax was nearly flat over them; on the same validation pairs RR 71.1 %
     # at 0.1, 77.8 / 84.4 / 88.9 / 88.9 / 84.4 % at 0.07 / 0.05 / 0.03 / 0.02 / 0.01
     # (MODEL_CARD.md, outdoor section).
+    # The structure refinement (point-to-plane ICP on the clouds as given, the moving one capped
+    # at 20 k points) as its last pose stage: on the same validation pairs RR 91.1 % against
+    # 88.9 %, no wrong result accepted (1 without), RE / TE 0.18 deg / 2.8 cm against 0.32 deg /
+    # 4.9 cm; about 0.2 s more per street pair (MODEL_CARD.md, "Structure refinement").
     'outdoor': scaled(_FAST, 5.0, name='outdoor').with_stage(
         keypoints={'num_keypoints': 2000, 'ground_band_m': 0.3},
-        patches={'scales': MULTI_SCALE}, matching={'temperature': 0.02}),
+        patches={'scales': MULTI_SCALE}, matching={'temperature': 0.02},
+        pose={'structure_refine': True}),
     # `fast` with a network a third of the cost on a CPU without bf16 / AMX units: 3D channels
     # 1-4-8-16, 2D 16-16, trained by distillation from `fast`'s weights on `fast`'s data
     # (`vrhcf train --preset lite --distill-from vrhcf_core/weights/fast.safetensors`,

@@ -189,19 +189,22 @@ def ransac_pose(
     return T, mask
 
 
-def _neighbourhood_spread(points: np.ndarray, tree, *, radius_m: float, max_nn: int
+def _neighbourhood_spread(points: np.ndarray, tree, *, radius_m: float, max_nn: int,
+                          at: np.ndarray | None = None
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(count (N,), eigenvalues (N, 3) ascending, eigenvectors (N, 3, 3))`` of the scatter of
     each point's neighbourhood: up to `max_nn` neighbours within `radius_m`, the point itself
-    included (Open3D's hybrid search)."""
-    distance, index = tree.query(points, k=min(max_nn, len(points)), distance_upper_bound=radius_m,
-                                 workers=-1)
-    distance, index = distance.reshape(len(points), -1), index.reshape(len(points), -1)
+    included (Open3D's hybrid search). `tree` holds `points`; `at` (Q,): only these points'
+    (the same values as their rows of the whole result)."""
+    centres = points if at is None else points[at]
+    distance, index = tree.query(centres, k=min(max_nn, len(points)),
+                                 distance_upper_bound=radius_m, workers=-1)
+    distance, index = distance.reshape(len(centres), -1), index.reshape(len(centres), -1)
     valid = np.isfinite(distance)  # (N, k)
     count = valid.sum(axis=1)  # (N,)
     # offsets from the point itself (short vectors: no cancellation far from the origin), the
     # missing neighbours' zero; scatter about the mean = sum o o^T - (sum o)(sum o)^T / count
-    offsets = points[np.where(valid, index, 0)] - points[:, None, :]  # (N, k, 3)
+    offsets = points[np.where(valid, index, 0)] - centres[:, None, :]  # (N, k, 3)
     offsets[~valid] = 0.0
     total = offsets.sum(axis=1)  # (N, 3)
     scatter = (np.matmul(offsets.transpose(0, 2, 1), offsets)
@@ -210,14 +213,35 @@ def _neighbourhood_spread(points: np.ndarray, tree, *, radius_m: float, max_nn: 
     return count, values, vectors
 
 
-def _normals(points: np.ndarray, tree, *, radius_m: float, max_nn: int) -> np.ndarray:
-    """Unoriented unit normals (N, 3): the least-variance axis of each point's neighbourhood
-    (`_neighbourhood_spread`). Points with fewer than 3 neighbours get a zero normal (they drop
-    out of point-to-plane)."""
-    count, _, vectors = _neighbourhood_spread(points, tree, radius_m=radius_m, max_nn=max_nn)
+def _normals(points: np.ndarray, tree, *, radius_m: float, max_nn: int,
+             at: np.ndarray | None = None) -> np.ndarray:
+    """Unoriented unit normals (N, 3), or only those of the points `at` (Q,): the
+    least-variance axis of each point's neighbourhood (`_neighbourhood_spread`). Points with
+    fewer than 3 neighbours get a zero normal (they drop out of point-to-plane)."""
+    count, _, vectors = _neighbourhood_spread(points, tree, radius_m=radius_m, max_nn=max_nn,
+                                              at=at)
     normals = vectors[:, :, 0]
     normals[count < 3] = 0.0
     return normals
+
+
+class _LazyNormals:
+    """`_normals` of a cloud computed for a point when first asked for (ICP asks only for the
+    points nearest the moving cloud: on a street pair a fraction of the model's), the same
+    values as computing all of them at once."""
+
+    def __init__(self, points: np.ndarray, tree, *, radius_m: float, max_nn: int):
+        self._points, self._tree, self._radius, self._max_nn = points, tree, radius_m, max_nn
+        self._normals = np.zeros((len(points), 3))
+        self._known = np.zeros(len(points), dtype=bool)
+
+    def __getitem__(self, index: np.ndarray) -> np.ndarray:
+        new = np.unique(index[~self._known[index]])
+        if len(new):
+            self._normals[new] = _normals(self._points, self._tree, radius_m=self._radius,
+                                          max_nn=self._max_nn, at=new)
+            self._known[new] = True
+        return self._normals[index]
 
 
 def _point_to_plane_step(source: np.ndarray, target: np.ndarray,
@@ -273,11 +297,12 @@ def refine_icp(
     tree = cKDTree(target_cloud) if target_tree is None else target_tree
     if tree.n != len(target_cloud):
         raise ValueError(f'target_tree holds {tree.n} points, target_cloud {len(target_cloud)}')
-    normals = (_normals(target_cloud, tree, radius_m=2.0 * max_correspondence_distance, max_nn=30)
-               if point_to_plane else None)
+    normals = (_LazyNormals(target_cloud, tree, radius_m=2.0 * max_correspondence_distance,
+                            max_nn=30) if point_to_plane else None)
 
     def correspondences(moved: np.ndarray):
-        distance, index = tree.query(moved, distance_upper_bound=max_correspondence_distance)
+        distance, index = tree.query(moved, distance_upper_bound=max_correspondence_distance,
+                                     workers=-1)
         inlier = np.isfinite(distance)
         fitness_ = float(inlier.mean())
         rmse = float(np.sqrt(np.mean(distance[inlier] ** 2))) if inlier.any() else 0.0

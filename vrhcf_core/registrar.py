@@ -89,6 +89,9 @@ class RegistrationResult:
 
     transformation: np.ndarray  # (4, 4) float64, T_target_source
     converged: bool
+    # fitness, inlier_rmse, num_inliers, inlier_mask, confidence and evidence are those of the
+    # pose the verdict judged: `transformation`, or with pose.structure_refine the pose before
+    # that last polish (see Registrar.register_features)
     fitness: float  # share of source points within overlap_threshold_m of the target
     inlier_rmse: float  # m, over inlier correspondences (lower is better)
     num_inliers: int  # correspondences consistent with the transformation
@@ -392,6 +395,12 @@ class Registrar:
             start = time.perf_counter()
             T = self._refine(source_pts, target_pts, T, target_tree, source_sample, rng)
             timings['refine'] = time.perf_counter() - start
+        # The verdict judges this pose: the structure refinement below polishes it on the
+        # surfaces (and is not taken where it loses fitness), but it polishes a wrong pose as
+        # well, so its fitness no longer tells a right pose from a wrong one (a half-turned
+        # street scan refined onto its own surfaces was accepted at 0.96 by a model fitted on
+        # refined poses; MODEL_CARD.md, "Structure refinement on street pairs").
+        T_judged = T
         if cfg.pose.structure_refine and message == '':  # vrhcf_core/structure.py
             start = time.perf_counter()
             pose = cfg.pose
@@ -413,18 +422,19 @@ class Registrar:
         second_inliers, evidence = self._helper.beside(
             1,
             lambda: compute_evidence(
-                T, corr_source, corr_target, source_keypoints=source_kp,
+                T_judged, corr_source, corr_target, source_keypoints=source_kp,
                 target_keypoints=target_kp, source_sample=source_sample,
                 target_sample=target_sample, target_tree=target_tree,
                 inlier_threshold_m=cfg.pose.inlier_threshold_m,
                 overlap_threshold_m=cfg.acceptance.overlap_threshold_m, second_inliers=0,
                 rng=rng),
-            lambda: self._second_hypothesis_inliers(T, corr_source, corr_target))
+            lambda: self._second_hypothesis_inliers(T_judged, corr_source, corr_target))
         evidence = replace(evidence, second_inliers=second_inliers)
         confidence = (self.confidence_model.predict(evidence.features())
                       if self.confidence_model is not None else 0.0)
         timings['scoring'] = time.perf_counter() - start
-        mask = inlier_mask(corr_source, corr_target, T, threshold_m=cfg.pose.inlier_threshold_m)
+        mask = inlier_mask(corr_source, corr_target, T_judged,
+                           threshold_m=cfg.pose.inlier_threshold_m)
         if message:
             reason = 'pose_failed'
         else:

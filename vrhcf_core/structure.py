@@ -37,6 +37,9 @@ MIN_POINTS = 16
 # the share of the moving cloud within the ICP distance may fall by this much: on the rig pairs
 # of real roof scans (MODEL_CARD.md) refinements that improved the pose lost up to 0.004
 FITNESS_TOLERANCE = 0.02
+# the moving cloud's points the ICP and its fitness use: a random subset bounds the time of a
+# full street scan (46-78 k points) and leaves a sparse sensor's returns all in
+MAX_MOVING_POINTS = 20000
 
 
 @dataclass(frozen=True)
@@ -67,11 +70,14 @@ def _fitness(moving: np.ndarray, tree: cKDTree, T: np.ndarray, distance_m: float
 def refine_on_structure(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, *,
                         max_correspondence_distance: float, max_iterations: int = 30,
                         ground_plane: bool = False, ground_distance_m: float = 0.04,
-                        rng: np.random.Generator | None = None
+                        rng: np.random.Generator | None = None,
+                        max_moving_points: int | None = MAX_MOVING_POINTS
                         ) -> tuple[np.ndarray, StructureInfo]:
     """Refine T_init (4, 4, source -> target) by point-to-plane ICP on source (N, 3) and
     target (M, 3) (metres, each in its own frame), normals from the cloud that covers more of
-    the scene; see the module docstring. Returns (T_target_source (4, 4), StructureInfo).
+    the scene; see the module docstring. The other, moving cloud takes part with at most
+    `max_moving_points` of its points, drawn by `rng` (None: all). Returns (T_target_source
+    (4, 4), StructureInfo).
     ValueError for bad arguments; a refinement that does not apply is T_init with the reason."""
     source = np.asarray(source, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
@@ -93,6 +99,9 @@ def refine_on_structure(source: np.ndarray, target: np.ndarray, T_init: np.ndarr
     source_is_model = (_cells(source, max_correspondence_distance)
                        >= _cells(target, max_correspondence_distance))
     model, moving = (source, target) if source_is_model else (target, source)
+    if max_moving_points is not None and len(moving) > max_moving_points:
+        generator = np.random.default_rng(0) if rng is None else rng
+        moving = moving[np.sort(generator.choice(len(moving), max_moving_points, replace=False))]
     tree = cKDTree(model)
 
     def moving_to_model(T: np.ndarray) -> np.ndarray:

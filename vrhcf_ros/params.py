@@ -275,7 +275,8 @@ GENERAL_SPECS: tuple[ParamSpec, ...] = (
               'voxel are averaged.', min_value=1e-4, max_value=10.0),
     ParamSpec('structure_refine', False,
               'Refine each pose by point-to-plane ICP on the scene surfaces at full resolution '
-              '(pose.structure_refine, vrhcf_core/structure.py): two LiDARs of one rig.',
+              '(pose.structure_refine, vrhcf_core/structure.py): two LiDARs of one rig. The '
+              'outdoor preset has it on; true adds it to any other preset.',
               read_only=True),
     ParamSpec('calibration.min_samples', 10,
               'Accepted estimates needed before the calibration can converge.', min_value=1,

@@ -244,12 +244,13 @@ def test_fit_confidence_records_the_command_that_reproduces_its_file(tmp_path, m
     (root,) = _tiny_calibration_roots(tmp_path / 'calib')
     monkeypatch.delenv('VRHCF_KERNELS', raising=False)
     first = tmp_path / 'first.json'
-    assert main(['fit-confidence', '--preset', 'handcrafted', '--sim-root', str(root),
-                 '--l2', '0.5', '--output', str(first), '--report',
+    assert main(['fit-confidence', '--preset', 'handcrafted', '--set', 'pose.icp_refine=false',
+                 '--sim-root', str(root), '--l2', '0.5', '--output', str(first), '--report',
                  str(tmp_path / 'report1')]) == 0
     provenance = json.loads(first.read_text())['provenance']
     command = provenance['command']
-    assert command.startswith('vrhcf fit-confidence --preset handcrafted --sim-root calib ')
+    assert command.startswith('vrhcf fit-confidence --preset handcrafted '
+                              '--set pose.icp_refine=false --sim-root calib ')
     assert '--l2 0.5' in command and '--kernels ' in command
     assert 'calibration_rooms' not in provenance  # no simulated rooms were used
     assert provenance['pairs'] == 10 and 0.0 < provenance['success_rate'] < 1.0
@@ -260,6 +261,12 @@ def test_fit_confidence_records_the_command_that_reproduces_its_file(tmp_path, m
     monkeypatch.delenv('VRHCF_KERNELS', raising=False)
     assert main([*argv, '--output', str(second), '--report', str(tmp_path / 'report2')]) == 0
     assert second.read_bytes() == first.read_bytes()
+    # --set reaches the registrations: without it the evidence, and so the model, differ
+    argv.remove('--set')
+    argv.remove('pose.icp_refine=false')
+    third = tmp_path / 'third.json'
+    assert main([*argv, '--output', str(third), '--report', str(tmp_path / 'report3')]) == 0
+    assert json.loads(third.read_text())['mean'] != json.loads(first.read_text())['mean']
 
 
 def test_fit_confidence_real_pairs_keep_the_scale_and_variants_asked_for(tmp_path):

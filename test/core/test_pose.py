@@ -245,3 +245,23 @@ def test_icp_agrees_with_open3d(rng, point_to_plane):
     assert re_deg < 0.05 and te_m < 1e-3
     assert abs(fitness - expected.fitness) < 0.01
     assert abs(rmse_m - expected.inlier_rmse) < 1e-3
+
+
+def test_normals_of_some_points_and_lazily_equal_those_of_all(rng):
+    """`_normals(at=...)` and ICP's lazy normals give each point the value of the whole run."""
+    from scipy.spatial import cKDTree
+
+    from vrhcf_core.pose import _LazyNormals, _normals
+
+    points = _three_planes(rng) + np.array([40.0, -25.0, 3.0])  # far from the origin
+    tree = cKDTree(points)
+    every = _normals(points, tree, radius_m=0.3, max_nn=30)
+    assert np.allclose(np.linalg.norm(every, axis=1), 1.0)
+    some = rng.choice(len(points), 50, replace=False)
+    assert np.allclose(_normals(points, tree, radius_m=0.3, max_nn=30, at=some), every[some],
+                       atol=1e-12)
+    lazy = _LazyNormals(points, tree, radius_m=0.3, max_nn=30)
+    first = lazy[some[:20]]
+    again = lazy[np.concatenate([some, some[:5]])]  # known ones and new ones, repeated
+    assert np.allclose(first, every[some[:20]], atol=1e-12)
+    assert np.allclose(again, every[np.concatenate([some, some[:5]])], atol=1e-12)

@@ -255,7 +255,8 @@ def test_scaled_multiplies_every_length_and_nothing_else():
     assert big.keypoints.num_keypoints == fast.keypoints.num_keypoints
     outdoor = RegistrationConfig.preset('outdoor')
     assert replace(outdoor, keypoints=big.keypoints, patches=big.patches,
-                   matching=big.matching) == scaled(fast, 5.0, name='outdoor')
+                   matching=big.matching, pose=big.pose) == scaled(fast, 5.0, name='outdoor')
+    assert outdoor.pose == replace(big.pose, structure_refine=True)  # its last pose stage
     assert outdoor.matching == replace(fast.matching, temperature=0.02)  # sharper on streets
     assert outdoor.patches == replace(big.patches, scales=(1.0, 3.0))  # r and 3 r
     assert outdoor.keypoints.num_keypoints == 2000 and outdoor.keypoints.ground_band_m == 0.3

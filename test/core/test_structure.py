@@ -82,7 +82,8 @@ def test_config_checks_the_structure_fields():
     with pytest.raises(ConfigError, match='ground_plane'):
         RegistrationConfig.preset('fast').with_stage(pose={'ground_plane': True})
     outdoor = RegistrationConfig.preset('outdoor').pose
-    assert not outdoor.structure_refine and not outdoor.ground_plane
+    assert outdoor.structure_refine and not outdoor.ground_plane  # street pairs: on
+    assert not RegistrationConfig.preset('fast').pose.structure_refine
     assert outdoor.ground_plane_distance_m == pytest.approx(5.0 * 0.04)
 
 
@@ -98,5 +99,31 @@ def test_registrar_runs_the_stage_on_its_own_finer_clouds():
     refined = registrar.register(source, target)
     assert plain.converged and refined.converged
     assert not np.allclose(refined.transformation, plain.transformation)
+    # the verdict judges the pose before the polish: the same evidence as without the stage
+    assert refined.evidence == plain.evidence and refined.confidence == plain.confidence
+    assert np.array_equal(refined.inlier_mask, plain.inlier_mask)
+    assert refined.num_inliers == plain.num_inliers == int(refined.inlier_mask.sum())
     assert errors(refined.transformation, T_true)[1] <= errors(plain.transformation, T_true)[1]
     assert errors(refined.transformation, T_true)[1] < 0.01
+
+
+def test_a_large_moving_cloud_takes_part_with_a_random_subset(rng, monkeypatch):
+    source, target = street(rng, 30_000), sparse_side(rng, 12_000)
+    T_init = T_SIDE_ROOF @ OFF
+    sizes = []
+    icp = structure.refine_icp
+
+    def counting(moving, *args, **kwargs):
+        sizes.append(len(moving))
+        return icp(moving, *args, **kwargs)
+
+    monkeypatch.setattr(structure, 'refine_icp', counting)
+    results = [refine_on_structure(source, target, T_init, max_correspondence_distance=0.3,
+                                   rng=np.random.default_rng(seed), max_moving_points=cap)
+               for seed, cap in ((1, 3000), (1, 3000), (2, None))]
+    assert sizes == [3000, 3000, 3000, 3000, 12_000, 12_000]  # two ICP stages per call
+    assert np.array_equal(results[0][0], results[1][0])  # the same draw, the same pose
+    for T, info in results:
+        angle, shift = errors(T, T_SIDE_ROOF)
+        assert info.applied and angle < 0.05 and shift < 0.01, (angle, shift)
+    assert structure.MAX_MOVING_POINTS >= 12_000  # a sparse side sensor's sweep stays whole

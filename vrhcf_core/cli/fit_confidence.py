@@ -58,6 +58,12 @@ REAL_SCALES = ('all', 'room', 'street')
 
 def add_arguments(parser) -> None:
     parser.add_argument('--preset', default='fast')
+    parser.add_argument('--set', action='append', default=[], metavar='STAGE.FIELD=VALUE',
+                        dest='overrides',
+                        help="a field over the preset's (repeatable), as `vrhcf register "
+                             "--set`; `outdoor`'s model is fitted with "
+                             'pose.structure_refine=false: its verdict judges the pose before '
+                             'that polish')
     parser.add_argument('--weights', default=None, help='3DCCN weights (default: shipped)')
     parser.add_argument('--device', default='auto')
     parser.add_argument('--sim-pairs', type=int, default=120,
@@ -150,6 +156,7 @@ def _simulated_roots(folder: Path, *, seed: int, pairs: int,
 def _command(args) -> str:
     """The command line that reproduces this fit (paths outside the repository as names)."""
     parts = [f'vrhcf fit-confidence --preset {args.preset}']
+    parts += [f'--set {item}' for item in args.overrides]
     if args.weights:
         parts.append(f'--weights {Path(args.weights).name}')
     if args.simulate is not None:
@@ -212,7 +219,8 @@ def run(args) -> int:
     if args.kernels:
         os.environ['VRHCF_KERNELS'] = args.kernels
     kernels.reset()  # the provenance lists the kernels this fit chose, no earlier ones
-    config = RegistrationConfig.preset(args.preset)
+    config = RegistrationConfig.preset(args.preset).with_overrides(
+        RegistrationConfig.parse_overrides(args.overrides))
     # the fit reads evidence, not the verdict: accept everything so no result is cut short
     config = replace(config, acceptance=replace(config.acceptance, min_confidence=0.0))
     registrar = Registrar(config, device=args.device, weights=args.weights)

@@ -9,7 +9,9 @@ behind calibrate mode (rotation median on SO(3), geometric median of the transla
 outliers). The estimate is scored against the rig's extrinsic:
 
     python -m vrhcf_core.eval.rig_calibration --root REAL_LIDAR --samples 5 --sweeps 1 \\
-        --method vrhcf:outdoor,pose.structure_refine=True
+        --method vrhcf:outdoor
+
+(`outdoor` ends with the structure refinement, `pose.structure_refine`.)
 """
 from __future__ import annotations
 
@@ -85,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--surfels', default='tangent', choices=('tangent', 'facing'),
                         help="the side sensor's virtual returns: on the roof scan's tangent "
                              "planes, or on discs facing it (the generator before)")
-    parser.add_argument('--method', default='vrhcf:outdoor,pose.structure_refine=True')
+    parser.add_argument('--method', default='vrhcf:outdoor')
     parser.add_argument('--device', default='auto')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--output', default=None, help='records as JSON')
