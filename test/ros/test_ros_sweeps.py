@@ -81,18 +81,19 @@ def test_calibrate_mode_registers_each_accumulation_of_sweeps(rng):
 
 
 def test_structure_refine_parameter_reaches_the_registrar(rng):
+    """`structure_refine: true` adds the stage to a preset without it; `outdoor` has it on by
+    its preset (the parameter left at false does not take it away)."""
     captured = {}
     registrar = GroundTruthRegistrar(T_TARGET_SOURCE)
-    parameters = {'mode': 'calibrate', 'warmup': False, 'structure_refine': True,
-                  'preset': 'outdoor'}
-    with running(registrar_factory=factory_for(registrar, captured), parameters=parameters):
-        pass
-    pose = captured['config'].pose
-    assert pose.structure_refine and not pose.ground_plane
-    with running(registrar_factory=factory_for(registrar, captured),
-                 parameters={'warmup': False}):
-        pass
-    assert not captured['config'].pose.structure_refine
+    for parameters, expected in (
+            ({'mode': 'calibrate', 'structure_refine': True, 'preset': 'fast'}, True),
+            ({'mode': 'calibrate', 'preset': 'outdoor'}, True),
+            ({'preset': 'fast'}, False)):
+        with running(registrar_factory=factory_for(registrar, captured),
+                     parameters={'warmup': False, **parameters}):
+            pass
+        pose = captured['config'].pose
+        assert pose.structure_refine is expected and not pose.ground_plane, parameters
 
 
 def _pair(points, frames=('s', 't'), stamp_ns=0):
