@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree
 
 from vrhcf_core.ground import GroundPlaneInfo, refine_with_ground_plane
 from vrhcf_core.pose import refine_icp
+from vrhcf_core.preprocess import occupied_voxels
 from vrhcf_core.transforms import apply_transform, inverse_transform
 
 __all__ = ['StructureInfo', 'refine_on_structure']
@@ -55,11 +56,6 @@ class StructureInfo:
     fitness_before: float = 0.0
     fitness_after: float = 0.0
     ground: GroundPlaneInfo | None = field(default=None)
-
-
-def _cells(points: np.ndarray, size_m: float) -> int:
-    """Occupied cells of a `size_m` grid: how much of the scene a cloud covers."""
-    return len(np.unique(np.floor(points / size_m).astype(np.int64), axis=0))
 
 
 def _fitness(moving: np.ndarray, tree: cKDTree, T: np.ndarray, distance_m: float) -> float:
@@ -96,8 +92,8 @@ def refine_on_structure(source: np.ndarray, target: np.ndarray, T_init: np.ndarr
         return T_init, StructureInfo(False, f'too few points (source {len(source)}, target '
                                             f'{len(target)}; need {MIN_POINTS})')
     # the planes from the cloud that covers more: ICP moves the other one onto them
-    source_is_model = (_cells(source, max_correspondence_distance)
-                       >= _cells(target, max_correspondence_distance))
+    source_is_model = (occupied_voxels(source, max_correspondence_distance)
+                       >= occupied_voxels(target, max_correspondence_distance))
     model, moving = (source, target) if source_is_model else (target, source)
     if max_moving_points is not None and len(moving) > max_moving_points:
         generator = np.random.default_rng(0) if rng is None else rng
